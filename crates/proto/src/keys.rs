@@ -1,0 +1,245 @@
+//! Every Zenoh key expression of the service, built in one place.
+//!
+//! Layout (all under `mcp/v{SCHEMA_VERSION}`):
+//!
+//! | key | payload | publisher |
+//! |---|---|---|
+//! | `run/{run}/snapshot/{step}` | [`PolicySnapshot`](crate::PolicySnapshot) (bincode); also answered by the learner's snapshot store (queryable) | learner |
+//! | `run/{run}/metrics` | [`TrainingMetrics`](crate::TrainingMetrics) (JSON) | learner |
+//! | `run/{run}/eval/{step}` | [`EvalResult`](crate::EvalResult) (JSON) | evaluator |
+//! | `run/{run}/eval-claim/{step}` | [`EvalClaim`](crate::EvalClaim) (bincode) | evaluator |
+//! | `sweep/{sweep}/lease-request` | [`LeaseRequest`](crate::LeaseRequest) (bincode, query) | worker |
+//! | `sweep/{sweep}/trial/{trial}/result` | [`TrialResult`](crate::TrialResult) (bincode) | worker |
+//! | `sweep/{sweep}/progress` | [`SweepProgress`](crate::SweepProgress) (JSON) | coordinator |
+//! | `node/{node}/heartbeat` | [`Heartbeat`](crate::Heartbeat) (JSON) | every node |
+//! | `alive/{role}/{node}` | liveliness token | every node |
+//!
+//! Identifiers are [`Id`]s: they can never contain `/` or wildcards, so a key built here
+//! always names exactly what it says.
+
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+
+use crate::SCHEMA_VERSION;
+
+/// A run, sweep, trial or node identifier that is safe inside a key expression:
+/// 1–128 characters from `[A-Za-z0-9_.-]`, not starting with `.` or `-`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct Id(String);
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("invalid identifier {value:?}: {reason}")]
+pub struct IdError {
+    pub value: String,
+    pub reason: &'static str,
+}
+
+impl Id {
+    pub fn new(value: impl Into<String>) -> Result<Self, IdError> {
+        let value = value.into();
+        let reason = if value.is_empty() {
+            Some("it is empty")
+        } else if value.len() > 128 {
+            Some("it is longer than 128 characters")
+        } else if value.starts_with('.') || value.starts_with('-') {
+            Some("it starts with '.' or '-'")
+        } else if !value
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'.' || b == b'-')
+        {
+            Some("only letters, digits, '_', '.' and '-' are allowed")
+        } else {
+            None
+        };
+        match reason {
+            Some(reason) => Err(IdError { value, reason }),
+            None => Ok(Self(value)),
+        }
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl TryFrom<String> for Id {
+    type Error = IdError;
+    fn try_from(value: String) -> Result<Self, Self::Error> {
+        Self::new(value)
+    }
+}
+
+impl From<Id> for String {
+    fn from(id: Id) -> Self {
+        id.0
+    }
+}
+
+impl fmt::Display for Id {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::str::FromStr for Id {
+    type Err = IdError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::new(s)
+    }
+}
+
+/// Role of a node, as it appears in liveliness tokens and heartbeats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NodeRole {
+    Learner,
+    Evaluator,
+    Coordinator,
+    Worker,
+    Recorder,
+    Watcher,
+}
+
+impl NodeRole {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            NodeRole::Learner => "learner",
+            NodeRole::Evaluator => "evaluator",
+            NodeRole::Coordinator => "coordinator",
+            NodeRole::Worker => "worker",
+            NodeRole::Recorder => "recorder",
+            NodeRole::Watcher => "watcher",
+        }
+    }
+}
+
+/// The common prefix `mcp/v{SCHEMA_VERSION}`.
+pub fn root() -> String {
+    format!("mcp/v{SCHEMA_VERSION}")
+}
+
+/// A step segment or `*` when matching every step.
+fn step_part(step: Option<u64>) -> String {
+    step.map_or_else(|| "*".to_owned(), |s| s.to_string())
+}
+
+/// `run/{run}/snapshot/{step}`; `step = None` matches every snapshot of the run.
+pub fn snapshot(run: &Id, step: Option<u64>) -> String {
+    format!("{}/run/{run}/snapshot/{}", root(), step_part(step))
+}
+
+/// Snapshots of every run.
+pub fn all_snapshots() -> String {
+    format!("{}/run/*/snapshot/*", root())
+}
+
+/// Training metrics of one run.
+pub fn metrics(run: &Id) -> String {
+    format!("{}/run/{run}/metrics", root())
+}
+
+/// Training metrics of every run.
+pub fn all_metrics() -> String {
+    format!("{}/run/*/metrics", root())
+}
+
+/// Evaluation result of one snapshot; `step = None` matches every result of the run.
+pub fn eval_result(run: &Id, step: Option<u64>) -> String {
+    format!("{}/run/{run}/eval/{}", root(), step_part(step))
+}
+
+/// Evaluation results of every run.
+pub fn all_eval_results() -> String {
+    format!("{}/run/*/eval/*", root())
+}
+
+/// An evaluator's claim on a snapshot (so that each snapshot is evaluated once).
+pub fn eval_claim(run: &Id, step: Option<u64>) -> String {
+    format!("{}/run/{run}/eval-claim/{}", root(), step_part(step))
+}
+
+/// Where workers ask the coordinator of a sweep for a lease.
+pub fn lease_request(sweep: &Id) -> String {
+    format!("{}/sweep/{sweep}/lease-request", root())
+}
+
+/// Where a worker reports a trial's outcome.
+pub fn trial_result(sweep: &Id, trial: &Id) -> String {
+    format!("{}/sweep/{sweep}/trial/{trial}/result", root())
+}
+
+/// Every trial result of a sweep.
+pub fn all_trial_results(sweep: &Id) -> String {
+    format!("{}/sweep/{sweep}/trial/*/result", root())
+}
+
+/// Live progress of a sweep.
+pub fn sweep_progress(sweep: &Id) -> String {
+    format!("{}/sweep/{sweep}/progress", root())
+}
+
+/// A node's heartbeat.
+pub fn heartbeat(node: &Id) -> String {
+    format!("{}/node/{node}/heartbeat", root())
+}
+
+/// A node's liveliness token.
+pub fn alive(role: NodeRole, node: &Id) -> String {
+    format!("{}/alive/{}/{node}", root(), role.as_str())
+}
+
+/// Every liveliness token of one role.
+pub fn all_alive(role: NodeRole) -> String {
+    format!("{}/alive/{}/*", root(), role.as_str())
+}
+
+/// Parse `.../run/{run}/{what}/{step}` back into its run and step, for any `what`.
+/// Returns `None` for keys that are not of that shape.
+pub fn parse_run_step(key: &str, what: &str) -> Option<(Id, u64)> {
+    let rest = key.strip_prefix(&root())?.strip_prefix("/run/")?;
+    let mut parts = rest.split('/');
+    let run = Id::new(parts.next()?).ok()?;
+    if parts.next()? != what {
+        return None;
+    }
+    let step = parts.next()?.parse().ok()?;
+    parts.next().is_none().then_some((run, step))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ids_reject_key_expression_syntax() {
+        for bad in ["", "a/b", "*", "a*", "$x", "a?b", "a#b", ".hidden", "-x", "a b"] {
+            assert!(Id::new(bad).is_err(), "{bad:?} accepted");
+        }
+        assert!(Id::new("x".repeat(129)).is_err());
+        for good in ["run-1", "drawer-open_s0", "a.b", "R2"] {
+            assert_eq!(Id::new(good).unwrap().as_str(), good);
+        }
+    }
+
+    #[test]
+    fn keys_round_trip() {
+        let run = Id::new("mcp-drawer-open-s0").unwrap();
+        let k = snapshot(&run, Some(5000));
+        assert_eq!(k, "mcp/v1/run/mcp-drawer-open-s0/snapshot/5000");
+        assert_eq!(parse_run_step(&k, "snapshot"), Some((run.clone(), 5000)));
+        assert_eq!(parse_run_step(&k, "eval"), None);
+        assert_eq!(parse_run_step(&eval_result(&run, Some(7)), "eval"), Some((run.clone(), 7)));
+        assert_eq!(parse_run_step("mcp/v1/run/x/snapshot/notanumber", "snapshot"), None);
+        assert_eq!(parse_run_step("mcp/v2/run/x/snapshot/1", "snapshot"), None);
+        assert_eq!(snapshot(&run, None), "mcp/v1/run/mcp-drawer-open-s0/snapshot/*");
+    }
+
+    #[test]
+    fn ids_deserialize_with_validation() {
+        let ok: Id = serde_json::from_str("\"abc\"").unwrap();
+        assert_eq!(ok.as_str(), "abc");
+        assert!(serde_json::from_str::<Id>("\"a/b\"").is_err());
+    }
+}

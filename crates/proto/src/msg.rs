@@ -1,0 +1,364 @@
+//! Message types. Each implements [`Message`](crate::Message), whose `validate` rejects
+//! values that decode fine but make no sense (NaN rates, mismatched lengths, …).
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::keys::{Id, NodeRole};
+
+/// Hidden-layer activation of a network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    Relu,
+    LeakyRelu,
+    Tanh,
+}
+
+/// The policy network's architecture: everything an evaluator needs to rebuild it from a
+/// snapshot alone. The policy is a tanh-squashed Gaussian MLP (SPEC §2 step 3b).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyArch {
+    pub obs_dim: u32,
+    pub act_dim: u32,
+    pub hidden: Vec<u32>,
+    pub activation: Activation,
+    /// Bounds applied to the network's log-std output.
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+}
+
+/// Dataset statistics used to z-normalise observations: `(s − mean) / std`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NormStats {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+/// A policy snapshot published by a learner (bincode).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicySnapshot {
+    pub run_id: Id,
+    /// Gradient step at which the snapshot was taken.
+    pub step: u64,
+    /// Whether this step is on the evaluation schedule (every evaluation must happen).
+    pub scheduled: bool,
+    /// Algorithm that produced it (`mcp`, `iql`, …), for display.
+    pub algorithm: String,
+    /// Task the run trains on (a Meta-World or gymnasium id), so evaluators open the same env.
+    pub task: String,
+    pub arch: PolicyArch,
+    pub norm: NormStats,
+    /// Format of `weights`, e.g. `burn-record-bin-f32`.
+    pub weights_format: String,
+    pub weights: Vec<u8>,
+    pub created_unix_ms: u64,
+}
+
+/// Live training metrics of a run (JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingMetrics {
+    pub run_id: Id,
+    pub step: u64,
+    pub total_steps: u64,
+    /// Phase of the run: `reward_mle`, `dynamics_mle`, `mcp`, `done`, …
+    pub phase: String,
+    pub steps_per_s: f64,
+    pub wall_s: f64,
+    /// Named scalar values (losses, E1, E2, …).
+    pub values: BTreeMap<String, f64>,
+}
+
+/// Evaluation protocol of SPEC §5.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalProtocol {
+    /// Authors' code: 100 episodes, stochastic actions, success at the first success flag.
+    #[default]
+    Authors,
+    /// LiRE: 50 episodes, deterministic actions, success anywhere in the full episode.
+    Lire,
+}
+
+impl EvalProtocol {
+    pub fn default_episodes(self) -> u32 {
+        match self {
+            EvalProtocol::Authors => 100,
+            EvalProtocol::Lire => 50,
+        }
+    }
+
+    pub fn deterministic(self) -> bool {
+        matches!(self, EvalProtocol::Lire)
+    }
+
+    /// Whether an episode stops at its first success (authors) or runs to the horizon (LiRE).
+    pub fn stop_at_success(self) -> bool {
+        matches!(self, EvalProtocol::Authors)
+    }
+}
+
+/// A request to evaluate a snapshot (bincode).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalRequest {
+    pub run_id: Id,
+    pub step: u64,
+    pub protocol: EvalProtocol,
+    pub episodes: u32,
+    pub seed: u64,
+}
+
+/// An evaluator's claim on a snapshot, so that M evaluators evaluate each snapshot once.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalClaim {
+    pub run_id: Id,
+    pub step: u64,
+    pub evaluator_id: Id,
+    pub unix_ms: u64,
+}
+
+/// The result of evaluating one snapshot (JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalResult {
+    pub run_id: Id,
+    pub step: u64,
+    pub protocol: EvalProtocol,
+    pub episodes: u32,
+    /// Fraction of successful episodes, in [0, 1].
+    pub success_rate: f64,
+    pub mean_return: f64,
+    pub episode_lengths: Vec<u32>,
+    pub wall_s: f64,
+    pub evaluator_id: Id,
+}
+
+/// A scalar value of a trial's configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ParamValue {
+    Bool(bool),
+    Int(i64),
+    Float(f64),
+    Str(String),
+}
+
+/// One point of a sweep grid: config overrides (dotted field paths) and a seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialSpec {
+    pub sweep_id: Id,
+    pub trial_id: Id,
+    pub seed: u64,
+    pub params: BTreeMap<String, ParamValue>,
+}
+
+/// A worker asking for work (bincode, sent as a query).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LeaseRequest {
+    pub sweep_id: Id,
+    pub worker_id: Id,
+    /// Renew this lease instead of asking for a new one.
+    pub renew: Option<Id>,
+}
+
+/// The coordinator's answer to a lease request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum LeaseReply {
+    Granted(Lease),
+    Renewed { lease_id: Id, expires_unix_ms: u64 },
+    /// Nothing pending right now; ask again later.
+    NoWork,
+    /// Every trial is done or failed.
+    SweepFinished,
+    Rejected { reason: String },
+}
+
+/// A trial leased to one worker until `expires_unix_ms` (renewed while it runs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Lease {
+    pub lease_id: Id,
+    pub worker_id: Id,
+    pub trial: TrialSpec,
+    pub attempt: u32,
+    pub expires_unix_ms: u64,
+}
+
+/// How a trial ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum TrialOutcome {
+    /// Score = mean of the last 5 evaluations; curve = (step, success rate).
+    Done { score: f64, curve: Vec<(u64, f64)> },
+    Failed { reason: String },
+}
+
+/// A worker's report of a trial's outcome (bincode).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrialResult {
+    pub sweep_id: Id,
+    pub trial_id: Id,
+    pub lease_id: Id,
+    pub worker_id: Id,
+    pub outcome: TrialOutcome,
+}
+
+/// Live progress of a sweep (JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepProgress {
+    pub sweep_id: Id,
+    pub total: u32,
+    pub pending: u32,
+    pub leased: u32,
+    pub done: u32,
+    pub failed: u32,
+    pub best_trial: Option<Id>,
+    pub best_score: Option<f64>,
+    pub eta_s: Option<f64>,
+}
+
+/// A node's periodic heartbeat (JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Heartbeat {
+    pub node_id: Id,
+    pub role: NodeRole,
+    pub pid: u32,
+    pub host: String,
+    pub unix_ms: u64,
+    /// What it is doing, e.g. `evaluating run-x@5000`, `idle`.
+    pub status: String,
+}
+
+pub(crate) fn check(cond: bool, detail: impl FnOnce() -> String) -> Result<(), String> {
+    if cond { Ok(()) } else { Err(detail()) }
+}
+
+pub(crate) fn finite(name: &str, v: f64) -> Result<(), String> {
+    check(v.is_finite(), || format!("{name} is not finite ({v})"))
+}
+
+impl PolicyArch {
+    pub(crate) fn validate(&self) -> Result<(), String> {
+        check(self.obs_dim > 0 && self.obs_dim <= 1 << 16, || {
+            format!("obs_dim {} out of range", self.obs_dim)
+        })?;
+        check(self.act_dim > 0 && self.act_dim <= 1 << 12, || {
+            format!("act_dim {} out of range", self.act_dim)
+        })?;
+        check(!self.hidden.is_empty() && self.hidden.len() <= 16, || {
+            format!("{} hidden layers", self.hidden.len())
+        })?;
+        check(self.hidden.iter().all(|&h| h > 0 && h <= 1 << 14), || {
+            format!("hidden widths {:?} out of range", self.hidden)
+        })?;
+        finite("log_std_min", self.log_std_min.into())?;
+        finite("log_std_max", self.log_std_max.into())?;
+        check(self.log_std_min < self.log_std_max, || {
+            "log_std_min must be below log_std_max".into()
+        })
+    }
+}
+
+impl NormStats {
+    pub(crate) fn validate(&self, obs_dim: u32) -> Result<(), String> {
+        check(
+            self.mean.len() == obs_dim as usize && self.std.len() == obs_dim as usize,
+            || {
+                format!(
+                    "normalisation stats have {} means and {} stds for obs_dim {obs_dim}",
+                    self.mean.len(),
+                    self.std.len()
+                )
+            },
+        )?;
+        check(self.mean.iter().all(|v| v.is_finite()), || {
+            "non-finite mean".into()
+        })?;
+        check(self.std.iter().all(|v| v.is_finite() && *v > 0.0), || {
+            "std must be finite and > 0".into()
+        })
+    }
+}
+
+impl PolicySnapshot {
+    pub(crate) fn validate(&self) -> Result<(), String> {
+        self.arch.validate()?;
+        self.norm.validate(self.arch.obs_dim)?;
+        check(!self.weights.is_empty(), || "no weights".into())?;
+        check(!self.task.is_empty(), || "no task".into())
+    }
+}
+
+impl TrainingMetrics {
+    pub(crate) fn validate(&self) -> Result<(), String> {
+        check(self.step <= self.total_steps, || {
+            format!("step {} > total_steps {}", self.step, self.total_steps)
+        })?;
+        check(self.steps_per_s.is_finite() && self.steps_per_s >= 0.0, || {
+            format!("steps_per_s {}", self.steps_per_s)
+        })?;
+        check(self.wall_s.is_finite() && self.wall_s >= 0.0, || {
+            format!("wall_s {}", self.wall_s)
+        })
+        // `values` may legitimately hold NaN (a diverged loss is worth seeing).
+    }
+}
+
+impl EvalRequest {
+    pub(crate) fn validate(&self) -> Result<(), String> {
+        check(self.episodes > 0 && self.episodes <= 100_000, || {
+            format!("{} episodes", self.episodes)
+        })
+    }
+}
+
+impl EvalResult {
+    pub(crate) fn validate(&self) -> Result<(), String> {
+        check((0.0..=1.0).contains(&self.success_rate), || {
+            format!("success_rate {} outside [0, 1]", self.success_rate)
+        })?;
+        finite("mean_return", self.mean_return)?;
+        check(self.episodes > 0, || "zero episodes".into())?;
+        check(self.episode_lengths.len() == self.episodes as usize, || {
+            format!(
+                "{} episode lengths for {} episodes",
+                self.episode_lengths.len(),
+                self.episodes
+            )
+        })?;
+        check(self.wall_s.is_finite() && self.wall_s >= 0.0, || {
+            format!("wall_s {}", self.wall_s)
+        })
+    }
+}
+
+impl TrialSpec {
+    pub(crate) fn validate(&self) -> Result<(), String> {
+        for (k, v) in &self.params {
+            check(!k.is_empty(), || "empty parameter name".into())?;
+            if let ParamValue::Float(f) = v {
+                finite(k, *f)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl TrialResult {
+    pub(crate) fn validate(&self) -> Result<(), String> {
+        match &self.outcome {
+            TrialOutcome::Done { score, curve } => {
+                finite("score", *score)?;
+                curve.iter().try_for_each(|(_, v)| finite("curve value", *v))
+            }
+            TrialOutcome::Failed { .. } => Ok(()),
+        }
+    }
+}
+
+impl SweepProgress {
+    pub(crate) fn validate(&self) -> Result<(), String> {
+        check(
+            self.pending + self.leased + self.done + self.failed == self.total,
+            || "trial counts do not add up to total".into(),
+        )
+    }
+}
