@@ -132,7 +132,10 @@ pub fn peek_header(bytes: &[u8]) -> Result<EnvelopeHeader, ProtoError> {
     }
     let schema = u16::from_le_bytes([bytes[4], bytes[5]]);
     if schema != SCHEMA_VERSION {
-        return Err(ProtoError::WrongSchema { found: schema, expected: SCHEMA_VERSION });
+        return Err(ProtoError::WrongSchema {
+            found: schema,
+            expected: SCHEMA_VERSION,
+        });
     }
     let kind = MessageKind::from_tag(bytes[6])
         .ok_or_else(|| ProtoError::NotMcp(format!("unknown message kind tag {}", bytes[6])))?;
@@ -146,7 +149,10 @@ pub fn encode<T: Message>(msg: &T) -> Result<Vec<u8>, ProtoError> {
     out.extend_from_slice(&SCHEMA_VERSION.to_le_bytes());
     out.push(T::KIND as u8);
     bincode::serde::encode_into_std_write(msg, &mut out, config()).map_err(|e| {
-        ProtoError::Encode { kind: T::KIND.name(), detail: e.to_string() }
+        ProtoError::Encode {
+            kind: T::KIND.name(),
+            detail: e.to_string(),
+        }
     })?;
     Ok(out)
 }
@@ -161,15 +167,21 @@ pub fn decode<T: Message>(bytes: &[u8]) -> Result<T, ProtoError> {
         });
     }
     let body = &bytes[HEADER_LEN..];
-    let (msg, used): (T, usize) = bincode::serde::decode_from_slice(body, config())
-        .map_err(|e| ProtoError::Malformed { kind: T::KIND.name(), detail: e.to_string() })?;
+    let (msg, used): (T, usize) =
+        bincode::serde::decode_from_slice(body, config()).map_err(|e| ProtoError::Malformed {
+            kind: T::KIND.name(),
+            detail: e.to_string(),
+        })?;
     if used != body.len() {
         return Err(ProtoError::Malformed {
             kind: T::KIND.name(),
             detail: format!("{} trailing bytes", body.len() - used),
         });
     }
-    msg.validate().map_err(|detail| ProtoError::Invalid { kind: T::KIND.name(), detail })?;
+    msg.validate().map_err(|detail| ProtoError::Invalid {
+        kind: T::KIND.name(),
+        detail,
+    })?;
     Ok(msg)
 }
 
@@ -191,8 +203,8 @@ pub fn encode_json<T: Message>(msg: &T) -> Result<Vec<u8>, ProtoError> {
 
 /// Decodes and validates a JSON message of kind `T`.
 pub fn decode_json<T: Message>(bytes: &[u8]) -> Result<T, ProtoError> {
-    let mut value: serde_json::Value = serde_json::from_slice(bytes)
-        .map_err(|e| ProtoError::NotMcp(format!("not JSON: {e}")))?;
+    let mut value: serde_json::Value =
+        serde_json::from_slice(bytes).map_err(|e| ProtoError::NotMcp(format!("not JSON: {e}")))?;
     let obj = value
         .as_object_mut()
         .ok_or_else(|| ProtoError::NotMcp("not a JSON object".into()))?;
@@ -209,10 +221,18 @@ pub fn decode_json<T: Message>(bytes: &[u8]) -> Result<T, ProtoError> {
     let kind = obj.remove("kind");
     let kind = kind.as_ref().and_then(|v| v.as_str()).unwrap_or("<none>");
     if kind != T::KIND.name() {
-        return Err(ProtoError::WrongKind { expected: T::KIND.name(), found: kind.to_owned() });
+        return Err(ProtoError::WrongKind {
+            expected: T::KIND.name(),
+            found: kind.to_owned(),
+        });
     }
-    let msg: T = serde_json::from_value(value)
-        .map_err(|e| ProtoError::Malformed { kind: T::KIND.name(), detail: e.to_string() })?;
-    msg.validate().map_err(|detail| ProtoError::Invalid { kind: T::KIND.name(), detail })?;
+    let msg: T = serde_json::from_value(value).map_err(|e| ProtoError::Malformed {
+        kind: T::KIND.name(),
+        detail: e.to_string(),
+    })?;
+    msg.validate().map_err(|detail| ProtoError::Invalid {
+        kind: T::KIND.name(),
+        detail,
+    })?;
     Ok(msg)
 }

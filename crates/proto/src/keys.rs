@@ -214,7 +214,9 @@ mod tests {
 
     #[test]
     fn ids_reject_key_expression_syntax() {
-        for bad in ["", "a/b", "*", "a*", "$x", "a?b", "a#b", ".hidden", "-x", "a b"] {
+        for bad in [
+            "", "a/b", "*", "a*", "$x", "a?b", "a#b", ".hidden", "-x", "a b",
+        ] {
             assert!(Id::new(bad).is_err(), "{bad:?} accepted");
         }
         assert!(Id::new("x".repeat(129)).is_err());
@@ -230,10 +232,19 @@ mod tests {
         assert_eq!(k, "mcp/v1/run/mcp-drawer-open-s0/snapshot/5000");
         assert_eq!(parse_run_step(&k, "snapshot"), Some((run.clone(), 5000)));
         assert_eq!(parse_run_step(&k, "eval"), None);
-        assert_eq!(parse_run_step(&eval_result(&run, Some(7)), "eval"), Some((run.clone(), 7)));
-        assert_eq!(parse_run_step("mcp/v1/run/x/snapshot/notanumber", "snapshot"), None);
+        assert_eq!(
+            parse_run_step(&eval_result(&run, Some(7)), "eval"),
+            Some((run.clone(), 7))
+        );
+        assert_eq!(
+            parse_run_step("mcp/v1/run/x/snapshot/notanumber", "snapshot"),
+            None
+        );
         assert_eq!(parse_run_step("mcp/v2/run/x/snapshot/1", "snapshot"), None);
-        assert_eq!(snapshot(&run, None), "mcp/v1/run/mcp-drawer-open-s0/snapshot/*");
+        assert_eq!(
+            snapshot(&run, None),
+            "mcp/v1/run/mcp-drawer-open-s0/snapshot/*"
+        );
     }
 
     #[test]

@@ -16,7 +16,7 @@ pub mod keys;
 pub mod msg;
 
 pub use codec::{
-    Message, MessageKind, decode, decode_json, encode, encode_json, peek_header, EnvelopeHeader,
+    EnvelopeHeader, Message, MessageKind, decode, decode_json, encode, encode_json, peek_header,
 };
 pub use keys::{Id, IdError};
 pub use msg::*;
@@ -33,7 +33,10 @@ pub enum ProtoError {
     #[error("schema version {found} is not supported (this build speaks {expected})")]
     WrongSchema { found: u16, expected: u16 },
     #[error("expected a `{expected}` message, got `{found}`")]
-    WrongKind { expected: &'static str, found: String },
+    WrongKind {
+        expected: &'static str,
+        found: String,
+    },
     #[error("malformed `{kind}` message: {detail}")]
     Malformed { kind: &'static str, detail: String },
     #[error("invalid `{kind}` message: {detail}")]

@@ -165,12 +165,17 @@ pub struct LeaseRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum LeaseReply {
     Granted(Lease),
-    Renewed { lease_id: Id, expires_unix_ms: u64 },
+    Renewed {
+        lease_id: Id,
+        expires_unix_ms: u64,
+    },
     /// Nothing pending right now; ask again later.
     NoWork,
     /// Every trial is done or failed.
     SweepFinished,
-    Rejected { reason: String },
+    Rejected {
+        reason: String,
+    },
 }
 
 /// A trial leased to one worker until `expires_unix_ms` (renewed while it runs).
@@ -187,8 +192,13 @@ pub struct Lease {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum TrialOutcome {
     /// Score = mean of the last 5 evaluations; curve = (step, success rate).
-    Done { score: f64, curve: Vec<(u64, f64)> },
-    Failed { reason: String },
+    Done {
+        score: f64,
+        curve: Vec<(u64, f64)>,
+    },
+    Failed {
+        reason: String,
+    },
 }
 
 /// A worker's report of a trial's outcome (bincode).
@@ -292,9 +302,10 @@ impl TrainingMetrics {
         check(self.step <= self.total_steps, || {
             format!("step {} > total_steps {}", self.step, self.total_steps)
         })?;
-        check(self.steps_per_s.is_finite() && self.steps_per_s >= 0.0, || {
-            format!("steps_per_s {}", self.steps_per_s)
-        })?;
+        check(
+            self.steps_per_s.is_finite() && self.steps_per_s >= 0.0,
+            || format!("steps_per_s {}", self.steps_per_s),
+        )?;
         check(self.wall_s.is_finite() && self.wall_s >= 0.0, || {
             format!("wall_s {}", self.wall_s)
         })
@@ -347,7 +358,9 @@ impl TrialResult {
         match &self.outcome {
             TrialOutcome::Done { score, curve } => {
                 finite("score", *score)?;
-                curve.iter().try_for_each(|(_, v)| finite("curve value", *v))
+                curve
+                    .iter()
+                    .try_for_each(|(_, v)| finite("curve value", *v))
             }
             TrialOutcome::Failed { .. } => Ok(()),
         }

@@ -24,7 +24,10 @@ fn snapshot() -> PolicySnapshot {
             log_std_min: -5.0,
             log_std_max: 2.0,
         },
-        norm: NormStats { mean: vec![0.0, 1.0, 2.0], std: vec![1.0, 0.5, 1e-3] },
+        norm: NormStats {
+            mean: vec![0.0, 1.0, 2.0],
+            std: vec![1.0, 0.5, 1e-3],
+        },
         weights_format: "test".into(),
         weights: (0..=255).collect(),
         created_unix_ms: 1,
@@ -49,7 +52,10 @@ fn eval_result() -> EvalResult {
 fn binary_round_trip() {
     let s = snapshot();
     let bytes = encode(&s).unwrap();
-    assert_eq!(peek_header(&bytes).unwrap().kind, MessageKind::PolicySnapshot);
+    assert_eq!(
+        peek_header(&bytes).unwrap().kind,
+        MessageKind::PolicySnapshot
+    );
     assert_eq!(decode::<PolicySnapshot>(&bytes).unwrap(), s);
 
     let lease = LeaseReply::Granted(Lease {
@@ -69,7 +75,10 @@ fn binary_round_trip() {
         attempt: 1,
         expires_unix_ms: 99,
     });
-    assert_eq!(decode::<LeaseReply>(&encode(&lease).unwrap()).unwrap(), lease);
+    assert_eq!(
+        decode::<LeaseReply>(&encode(&lease).unwrap()).unwrap(),
+        lease
+    );
 }
 
 #[test]
@@ -89,15 +98,24 @@ fn wrong_version_kind_and_values_are_rejected() {
     bytes[4] = 9;
     assert!(matches!(
         decode::<PolicySnapshot>(&bytes),
-        Err(ProtoError::WrongSchema { found: 9, expected: 1 })
+        Err(ProtoError::WrongSchema {
+            found: 9,
+            expected: 1
+        })
     ));
 
     let bytes = encode(&snapshot()).unwrap();
-    assert!(matches!(decode::<EvalClaim>(&bytes), Err(ProtoError::WrongKind { .. })));
+    assert!(matches!(
+        decode::<EvalClaim>(&bytes),
+        Err(ProtoError::WrongKind { .. })
+    ));
 
     let mut trailing = bytes.clone();
     trailing.push(0);
-    assert!(matches!(decode::<PolicySnapshot>(&trailing), Err(ProtoError::Malformed { .. })));
+    assert!(matches!(
+        decode::<PolicySnapshot>(&trailing),
+        Err(ProtoError::Malformed { .. })
+    ));
 
     let mut bad = snapshot();
     bad.norm.std[1] = 0.0;
@@ -107,14 +125,18 @@ fn wrong_version_kind_and_values_are_rejected() {
     let mut bad = eval_result();
     bad.success_rate = f64::NAN;
     // NaN cannot be written as JSON at all; over bincode it is caught by validation.
-    assert!(encode_json(&bad).is_err() || decode_json::<EvalResult>(&encode_json(&bad).unwrap()).is_err());
+    assert!(
+        encode_json(&bad).is_err()
+            || decode_json::<EvalResult>(&encode_json(&bad).unwrap()).is_err()
+    );
     bad.success_rate = 1.5;
     assert!(matches!(
         decode_json::<EvalResult>(&encode_json(&bad).unwrap()),
         Err(ProtoError::Invalid { .. })
     ));
 
-    let mut v: serde_json::Value = serde_json::from_slice(&encode_json(&eval_result()).unwrap()).unwrap();
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&encode_json(&eval_result()).unwrap()).unwrap();
     v["schema"] = 2.into();
     assert!(matches!(
         decode_json::<EvalResult>(&serde_json::to_vec(&v).unwrap()),

@@ -1,0 +1,198 @@
+"""A sim-bridge worker: K environments of one task, driven by the Rust side over stdin/stdout.
+
+Run as `python -m mcp_sim.worker`. stdout carries only frames: at start-up the real stdout is
+moved to a private descriptor and fd 1 is pointed at stderr, so a library that prints cannot
+corrupt the stream. The worker exits when its stdin closes (the parent went away), ignores
+SIGINT (Ctrl-C is the parent's to handle) and asks the kernel for SIGTERM when its parent dies.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import signal
+import sys
+
+from . import PROTOCOL_VERSION
+from .protocol import FrameError, read_frame, write_frame
+
+
+def _die_with_parent() -> None:
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            PR_SET_PDEATHSIG = 1
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        except OSError:
+            pass
+    # The parent may already be gone between fork and prctl.
+    if os.getppid() == 1:
+        sys.exit(0)
+
+
+def _import_stack():
+    """Import what a worker needs; returns package versions or raises ImportError."""
+    import importlib.metadata as md
+
+    import gymnasium  # noqa: F401
+    import metaworld  # noqa: F401
+    import mujoco  # noqa: F401
+    import numpy  # noqa: F401
+
+    return {p: md.version(p) for p in ("metaworld", "mujoco", "gymnasium", "numpy")}
+
+
+class Worker:
+    def __init__(self):
+        self.envs = []
+        self.kind = None
+        self.env_id = None
+        self.obs_dim = 0
+        self.act_dim = 0
+
+    def open(self, header, payload):
+        import numpy as np
+
+        from . import envs
+
+        if self.envs:
+            raise envs.EnvError("this worker already has environments open")
+        name = header.get("env")
+        num_envs = header.get("num_envs", 1)
+        if not isinstance(name, str) or not isinstance(num_envs, int) or not 1 <= num_envs <= 256:
+            return _bad("open needs a string `env` and an integer `num_envs` in [1, 256]")
+        made = [envs.make(name) for _ in range(num_envs)]
+        self.kind, self.env_id = made[0][0], made[0][1]
+        self.envs = [m[2] for m in made]
+        e0 = self.envs[0]
+        self.obs_dim = e0.obs_dim
+        self.act_dim = int(e0.act_low.shape[0])
+        self.np = np
+        return {
+            "op": "opened",
+            "env_id": self.env_id,
+            "kind": self.kind,
+            "num_envs": num_envs,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "act_low": [float(x) for x in e0.act_low],
+            "act_high": [float(x) for x in e0.act_high],
+            "horizon": e0.horizon,
+        }, b""
+
+    def reset(self, header, payload):
+        np = self.np
+        idx = header.get("envs")
+        seeds = header.get("seeds")
+        if idx is None:
+            idx = list(range(len(self.envs)))
+        if (
+            not isinstance(idx, list)
+            or not isinstance(seeds, list)
+            or len(idx) != len(seeds)
+            or not all(isinstance(i, int) and 0 <= i < len(self.envs) for i in idx)
+            or not all(isinstance(s, int) and s >= 0 for s in seeds)
+        ):
+            return _bad("reset needs `envs` (indices) and `seeds` (non-negative integers) of equal length")
+        obs = np.empty((len(idx), self.obs_dim), dtype=np.float32)
+        for row, (i, s) in enumerate(zip(idx, seeds)):
+            obs[row] = self.envs[i].reset(s)
+        return {"op": "obs", "n": len(idx)}, obs.tobytes()
+
+    def step(self, header, payload):
+        np = self.np
+        k = len(self.envs)
+        if len(payload) != 4 * k * self.act_dim:
+            return _bad(f"step payload has {len(payload)} bytes, expected {4 * k * self.act_dim} (f32 [{k}, {self.act_dim}])")
+        actions = np.frombuffer(payload, dtype=np.float32).reshape(k, self.act_dim)
+        if not np.isfinite(actions).all():
+            bad = int(np.argwhere(~np.isfinite(actions))[0][0])
+            return _bad(f"non-finite action for env {bad}")
+        active = header.get("active")
+        obs = np.zeros((k, self.obs_dim), dtype=np.float32)
+        rew = np.zeros(k, dtype=np.float64)
+        flags = np.zeros((3, k), dtype=np.uint8)
+        for i, env in enumerate(self.envs):
+            if active is not None and i not in active:
+                continue
+            a = np.clip(actions[i], env.act_low, env.act_high)
+            o, r, term, trunc, succ = env.step(a)
+            obs[i] = o
+            rew[i] = r
+            flags[0, i], flags[1, i], flags[2, i] = term, trunc, succ
+        return {"op": "stepped"}, obs.tobytes() + rew.tobytes() + flags.tobytes()
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+        self.envs = []
+
+
+def _bad(message):
+    return {"op": "error", "kind": "bad_request", "message": message}, b""
+
+
+def main() -> int:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent()
+    out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    inp = sys.stdin.buffer
+
+    try:
+        versions = _import_stack()
+    except ImportError as e:
+        write_frame(out, {
+            "op": "error",
+            "kind": "missing_package",
+            "package": getattr(e, "name", None) or str(e),
+            "message": f"{e} (python: {sys.executable})",
+        })
+        return 3
+    write_frame(out, {
+        "op": "hello",
+        "protocol": PROTOCOL_VERSION,
+        "pid": os.getpid(),
+        "python": platform.python_version(),
+        "packages": versions,
+    })
+
+    from .envs import EnvError
+
+    worker = Worker()
+    handlers = {"open": worker.open, "reset": worker.reset, "step": worker.step}
+    while True:
+        try:
+            frame = read_frame(inp)
+        except FrameError as e:
+            write_frame(out, {"op": "error", "kind": "bad_frame", "message": str(e)})
+            return 4
+        if frame is None:
+            worker.close()
+            return 0
+        header, payload = frame
+        op = header.get("op")
+        if op == "close":
+            worker.close()
+            write_frame(out, {"op": "closed"})
+            return 0
+        try:
+            if "_error" in header:
+                reply = _bad(header["_error"])
+            elif op not in handlers:
+                reply = _bad(f"unknown op {op!r}; expected one of open, reset, step, close")
+            elif op != "open" and not worker.envs:
+                reply = _bad(f"{op} before open")
+            else:
+                reply = handlers[op](header, payload)
+        except EnvError as e:
+            reply = {"op": "error", "kind": e.kind, "message": str(e), **e.extra}, b""
+        except Exception as e:  # a simulator error: report it, keep serving
+            reply = {"op": "error", "kind": "env_error", "message": f"{type(e).__name__}: {e}"}, b""
+        write_frame(out, *reply)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
