@@ -1,1 +1,51 @@
-fn main() {}
+//! `mcp`: the command-line entry point of the service.
+
+mod bench;
+mod data;
+mod pyrun;
+mod results;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "mcp",
+    version,
+    about = "Offline preference-based RL experiments with MCP (Model-based Conservative Planning)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Generate a medium-replay-like Meta-World dataset from scripted experts.
+    GenData(data::GenDataArgs),
+    /// Sample labelled preference pairs from a dataset with the scripted teacher.
+    GenPrefs(data::GenPrefsArgs),
+    /// Validate a dataset (and optionally a preference file) and print its statistics.
+    Inspect(data::InspectArgs),
+    /// Convert a LiRE replay-buffer pickle or a D4RL-style HDF5 file into a dataset.
+    Import(data::ImportArgs),
+    /// Benchmark env steps/s through the sim-bridge against a plain Python loop.
+    BenchBridge(bench::BenchBridgeArgs),
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::GenData(a) => data::gen_data(a),
+        Command::GenPrefs(a) => data::gen_prefs(a),
+        Command::Inspect(a) => data::inspect(a),
+        Command::Import(a) => data::import(a),
+        Command::BenchBridge(a) => bench::bench_bridge(a),
+    }
+}

@@ -51,6 +51,20 @@ impl BridgeConfig {
         Err(BridgeError::PythonNotFound { tried })
     }
 
+    /// `python -m <module>` with the `mcp_sim` package importable.
+    pub fn python_module(&self, module: &str) -> std::process::Command {
+        let mut pythonpath = std::ffi::OsString::from(&self.package_dir);
+        if let Some(old) = std::env::var_os("PYTHONPATH") {
+            pythonpath.push(":");
+            pythonpath.push(old);
+        }
+        let mut cmd = std::process::Command::new(&self.python);
+        cmd.args(["-u", "-m", module])
+            .env("PYTHONPATH", pythonpath)
+            .env("PYTHONDONTWRITEBYTECODE", "1");
+        cmd
+    }
+
     /// A configuration with the given interpreter and default timeouts.
     pub fn with_python(python: impl Into<PathBuf>) -> Self {
         Self {

@@ -1,6 +1,6 @@
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, BufWriter};
-use std::process::{Child, ChildStdin, Command, Stdio};
+use std::process::{Child, ChildStdin, Stdio};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -64,15 +64,8 @@ struct Proc {
 
 impl Proc {
     fn spawn(cfg: &BridgeConfig) -> Result<Self> {
-        let mut pythonpath = std::ffi::OsString::from(&cfg.package_dir);
-        if let Some(old) = std::env::var_os("PYTHONPATH") {
-            pythonpath.push(":");
-            pythonpath.push(old);
-        }
-        let mut child = Command::new(&cfg.python)
-            .args(["-u", "-m", "mcp_sim.worker"])
-            .env("PYTHONPATH", pythonpath)
-            .env("PYTHONDONTWRITEBYTECODE", "1")
+        let mut child = cfg
+            .python_module("mcp_sim.worker")
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())

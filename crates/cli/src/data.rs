@@ -1,0 +1,250 @@
+//! Dataset commands: gen-data, gen-prefs, inspect, import.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use mcp_dataset::{Dataset, PrefSampling, Preferences};
+use serde_json::Value;
+
+use crate::pyrun::run_module;
+
+#[derive(Args, Debug)]
+pub struct GenDataArgs {
+    /// Meta-World task (v2 or v3 name), e.g. drawer-open.
+    #[arg(long)]
+    task: String,
+    #[arg(long, default_value_t = 200)]
+    episodes: u32,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output .npz (a description of how it was made goes beside it as .npz.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Python worker processes.
+    #[arg(long, default_value_t = 2)]
+    workers: u32,
+    /// Expert action-noise std at the start of the schedule.
+    #[arg(long, default_value_t = 1.0)]
+    noise_max: f64,
+    /// Expert action-noise std at the end of the schedule.
+    #[arg(long, default_value_t = 0.1)]
+    noise_min: f64,
+    /// Override behaviour-mode weights, e.g. `--mode-weights random=0 expert=0.5`
+    /// (modes: expert, other_task, biased, stop_short, delayed, random).
+    #[arg(long, num_args = 1..)]
+    mode_weights: Vec<String>,
+}
+
+pub fn gen_data(a: GenDataArgs) -> Result<()> {
+    let mut args = vec![
+        "--task".into(),
+        a.task.clone(),
+        "--episodes".into(),
+        a.episodes.to_string(),
+        "--seed".into(),
+        a.seed.to_string(),
+        "--out".into(),
+        a.out.display().to_string(),
+        "--workers".into(),
+        a.workers.to_string(),
+        "--noise-max".into(),
+        a.noise_max.to_string(),
+        "--noise-min".into(),
+        a.noise_min.to_string(),
+    ];
+    if !a.mode_weights.is_empty() {
+        args.push("--mode-weights".into());
+        args.extend(a.mode_weights.iter().cloned());
+    }
+    let bar = ProgressBar::new(u64::from(a.episodes)).with_style(
+        ProgressStyle::with_template(
+            "{spinner} {msg:>12} [{bar:30}] {pos}/{len} episodes, {per_sec}, ETA {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    bar.set_message(a.task.clone());
+    let events = run_module("mcp_sim.datagen", &args, |e| {
+        if e["event"] == "episode" {
+            bar.set_position(e["done"].as_u64().unwrap_or(0));
+            bar.set_message(format!(
+                "{:.0} % succ",
+                100.0 * e["success_so_far"].as_f64().unwrap_or(0.0)
+            ));
+        }
+    })?;
+    bar.finish_and_clear();
+    let summary = events
+        .iter()
+        .find(|e| e["event"] == "done")
+        .map(|e| e["summary"].clone())
+        .context("the generator finished without a summary")?;
+
+    let data = Dataset::load(&a.out).context("validating the generated dataset")?;
+    println!(
+        "dataset {}  ({} v3, seed {}, {:.1} s)",
+        a.out.display(),
+        a.task,
+        a.seed,
+        summary["seconds"].as_f64().unwrap_or(0.0)
+    );
+    println!("{}", data.stats());
+    println!("behaviour modes:");
+    if let Some(modes) = summary["modes"].as_object() {
+        for (m, v) in modes {
+            println!(
+                "  {m:<11} {:>4} episodes  success {:>5.1} %  mean return {:>7.1}",
+                v["episodes"],
+                100.0 * v["success"].as_f64().unwrap_or(0.0),
+                v["mean_return"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    let succ = data.stats().episode_success.unwrap_or(0.0);
+    if !(0.3..=0.6).contains(&succ) {
+        println!(
+            "note: episode success {:.1} % is outside the 30–60 % of medium-replay data; adjust --mode-weights or the noise schedule",
+            100.0 * succ
+        );
+    }
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct GenPrefsArgs {
+    /// Dataset .npz the segments come from.
+    #[arg(long)]
+    data: PathBuf,
+    /// Number of labelled pairs.
+    #[arg(short = 'n', long, default_value_t = 1000)]
+    pairs: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 25)]
+    segment_len: usize,
+    /// Return difference below which a pair is a tie (y = 0.5).
+    #[arg(long, default_value_t = 12.5)]
+    tie_threshold: f64,
+    /// Probability of flipping each label (paper Fig. 2b).
+    #[arg(long, default_value_t = 0.0)]
+    flip: f64,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn gen_prefs(a: GenPrefsArgs) -> Result<()> {
+    let data = Dataset::load(&a.data)?;
+    let s = PrefSampling {
+        n: a.pairs,
+        segment_len: a.segment_len,
+        tie_threshold: a.tie_threshold,
+        flip_prob: a.flip,
+        seed: a.seed,
+    };
+    let prefs = Preferences::sample(&data, &s)?;
+    if let Some(dir) = a.out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    prefs.save(&a.out)?;
+    let reread = Preferences::load(&a.out, &data).context("re-reading the written preferences")?;
+    anyhow::ensure!(
+        reread == prefs,
+        "preferences changed on a round trip through {}",
+        a.out.display()
+    );
+    println!(
+        "preferences {}  (seed {}, flip {})",
+        a.out.display(),
+        a.seed,
+        a.flip
+    );
+    println!("{}", prefs.stats());
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct InspectArgs {
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long)]
+    prefs: Option<PathBuf>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn inspect(a: InspectArgs) -> Result<()> {
+    let data = Dataset::load(&a.data)?;
+    let prefs = a
+        .prefs
+        .as_ref()
+        .map(|p| Preferences::load(p, &data))
+        .transpose()?;
+    if a.json {
+        let mut v = serde_json::json!({ "dataset": data.stats() });
+        if let Some(p) = &prefs {
+            v["preferences"] = serde_json::to_value(p.stats())?;
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!("dataset {}", a.data.display());
+        println!("{}", data.stats());
+        if let (Some(p), Some(path)) = (&prefs, &a.prefs) {
+            println!("preferences {}", path.display());
+            println!("{}", p.stats());
+        }
+    }
+    Ok(())
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum ImportFormat {
+    /// LiRE replay-buffer pickle (observations, actions, next_observations, rewards, dones).
+    Lire,
+    /// D4RL/Minari-style HDF5 (observations, actions, rewards, terminals, timeouts, …).
+    D4rl,
+}
+
+#[derive(Args, Debug)]
+pub struct ImportArgs {
+    #[arg(long, value_enum)]
+    format: ImportFormat,
+    #[arg(long)]
+    input: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    /// Episode length for files that do not flag episode ends.
+    #[arg(long, default_value_t = 500)]
+    episode_len: u32,
+}
+
+pub fn import(a: ImportArgs) -> Result<()> {
+    let format = match a.format {
+        ImportFormat::Lire => "lire",
+        ImportFormat::D4rl => "d4rl",
+    };
+    let abs = |p: &Path| std::path::absolute(p).unwrap_or_else(|_| p.to_owned());
+    let events = run_module(
+        "mcp_sim.convert",
+        &[
+            "--format".into(),
+            format.into(),
+            "--input".into(),
+            abs(&a.input).display().to_string(),
+            "--out".into(),
+            abs(&a.out).display().to_string(),
+            "--episode-len".into(),
+            a.episode_len.to_string(),
+        ],
+        |_: &Value| {},
+    )?;
+    for e in events.iter().filter(|e| e["event"] == "note") {
+        println!("note: {}", e["message"].as_str().unwrap_or_default());
+    }
+    let data = Dataset::load(&a.out).context("validating the converted dataset")?;
+    println!("imported {} → {}", a.input.display(), a.out.display());
+    println!("{}", data.stats());
+    Ok(())
+}
