@@ -116,7 +116,8 @@ impl Preferences {
             } else {
                 0.5
             };
-            if rng.random_bool(s.flip_prob) {
+            // Always one draw, so the pairs are the same whatever the flip probability.
+            if rng.random::<f64>() < s.flip_prob {
                 y = 1.0 - y;
             }
             idx0.push(i0);

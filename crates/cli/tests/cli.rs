@@ -1,0 +1,254 @@
+//! The `mcp` binary end to end on real Meta-World data (requires deploy/setup.sh's .venv).
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use mcp_dataset::{Dataset, Preferences};
+use mcp_sim_bridge::BridgeConfig;
+
+fn mcp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_mcp"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = mcp(args);
+    assert!(
+        o.status.success(),
+        "mcp {args:?} failed:\n{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8(o.stdout).unwrap()
+}
+
+fn same_data(a: &Dataset, b: &Dataset) -> bool {
+    a.observations == b.observations
+        && a.actions == b.actions
+        && a.rewards == b.rewards
+        && a.next_observations == b.next_observations
+        && a.timeouts == b.timeouts
+        && a.success == b.success
+}
+
+fn python(script: &str) {
+    let cfg = BridgeConfig::discover().unwrap();
+    let st = Command::new(&cfg.python)
+        .env("PYTHONPATH", &cfg.package_dir)
+        .args(["-c", script])
+        .status()
+        .unwrap();
+    assert!(st.success(), "python helper failed");
+}
+
+#[test]
+fn generation_is_deterministic_validated_and_summarised() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).display().to_string();
+    let out = ok(&[
+        "gen-data",
+        "--task",
+        "lever-pull-v2",
+        "--episodes",
+        "6",
+        "--seed",
+        "5",
+        "--workers",
+        "2",
+        "--out",
+        &p("a.npz"),
+    ]);
+    assert!(out.contains("transitions          3000"), "{out}");
+    assert!(out.contains("episode success"), "{out}");
+    assert!(out.contains("behaviour modes"), "{out}");
+    ok(&[
+        "gen-data",
+        "--task",
+        "lever-pull",
+        "--episodes",
+        "6",
+        "--seed",
+        "5",
+        "--workers",
+        "1",
+        "--out",
+        &p("b.npz"),
+    ]);
+    ok(&[
+        "gen-data",
+        "--task",
+        "lever-pull",
+        "--episodes",
+        "6",
+        "--seed",
+        "6",
+        "--out",
+        &p("c.npz"),
+    ]);
+    let (a, b, c) = (
+        Dataset::load(p("a.npz")).unwrap(),
+        Dataset::load(p("b.npz")).unwrap(),
+        Dataset::load(p("c.npz")).unwrap(),
+    );
+    assert!(
+        same_data(&a, &b),
+        "same seed → same data, whatever the worker count"
+    );
+    assert!(!same_data(&a, &c), "another seed → other data");
+    assert_eq!(a.episodes.len(), 6);
+    assert!(a.timeouts.iter().filter(|&&t| t).count() == 6 && a.timeouts[499] && a.timeouts[2999]);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("a.npz") + ".json").unwrap()).unwrap();
+    assert_eq!(meta["episodes_detail"].as_array().unwrap().len(), 6);
+
+    let out = ok(&[
+        "gen-prefs",
+        "--data",
+        &p("a.npz"),
+        "-n",
+        "300",
+        "--seed",
+        "1",
+        "--out",
+        &p("p1.npz"),
+    ]);
+    assert!(out.contains("pairs 300 of 25-step segments"), "{out}");
+    ok(&[
+        "gen-prefs",
+        "--data",
+        &p("a.npz"),
+        "-n",
+        "300",
+        "--seed",
+        "1",
+        "--out",
+        &p("p2.npz"),
+    ]);
+    let (p1, p2) = (
+        Preferences::load(p("p1.npz"), &a).unwrap(),
+        Preferences::load(p("p2.npz"), &a).unwrap(),
+    );
+    assert_eq!(p1, p2);
+    let json = ok(&[
+        "inspect",
+        "--data",
+        &p("a.npz"),
+        "--prefs",
+        &p("p1.npz"),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(v["dataset"]["transitions"], 3000);
+    assert_eq!(v["preferences"]["pairs"], 300);
+}
+
+#[test]
+fn unknown_tasks_and_bad_files_fail_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x.npz").display().to_string();
+    let o = mcp(&[
+        "gen-data",
+        "--task",
+        "drawer-opne",
+        "--episodes",
+        "1",
+        "--out",
+        &out,
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("unknown task") && err.contains("drawer-open"),
+        "{err}"
+    );
+    assert!(!Path::new(&out).exists());
+
+    std::fs::write(&out, b"garbage").unwrap();
+    let o = mcp(&["inspect", "--data", &out]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a readable .npz archive"));
+}
+
+#[test]
+fn lire_pickles_and_d4rl_hdf5_import() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).display().to_string();
+    ok(&[
+        "gen-data",
+        "--task",
+        "drawer-open",
+        "--episodes",
+        "3",
+        "--seed",
+        "2",
+        "--out",
+        &p("src.npz"),
+    ]);
+    let src = Dataset::load(p("src.npz")).unwrap();
+    python(&format!(
+        r#"
+import numpy as np, pickle, h5py
+d = np.load({src:?})
+lire = {{k: d[k] for k in ("observations", "actions", "next_observations", "rewards")}}
+lire["dones"] = d["timeouts"].astype(np.float32)
+lire["success"] = d["success"]
+pickle.dump(lire, open({pkl:?}, "wb"))
+with h5py.File({h5:?}, "w") as f:
+    for k in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        f[k] = d[k]
+    f["infos/success"] = d["success"]
+"#,
+        src = p("src.npz"),
+        pkl = p("buf.pkl"),
+        h5 = p("d4rl.hdf5")
+    ));
+    let out = ok(&[
+        "import",
+        "--format",
+        "lire",
+        "--input",
+        &p("buf.pkl"),
+        "--out",
+        &p("lire.npz"),
+    ]);
+    assert!(out.contains("transitions          1500"), "{out}");
+    assert!(
+        same_data(&src, &Dataset::load(p("lire.npz")).unwrap()),
+        "a LiRE buffer imports losslessly"
+    );
+
+    // Without next_observations each episode loses its final transition.
+    let out = ok(&[
+        "import",
+        "--format",
+        "d4rl",
+        "--input",
+        &p("d4rl.hdf5"),
+        "--out",
+        &p("d4rl.npz"),
+    ]);
+    assert!(out.contains("note: no `next_observations`"), "{out}");
+    let d = Dataset::load(p("d4rl.npz")).unwrap();
+    assert_eq!((d.len(), d.episodes.len()), (1497, 3));
+    assert_eq!(d.observations.row(0), src.observations.row(0));
+    assert_eq!(d.next_observations.row(10), src.next_observations.row(10));
+
+    // A pickle that is not a replay buffer is refused with the reason.
+    python(&format!(
+        "import pickle; pickle.dump([1, 2], open({:?}, 'wb'))",
+        p("bad.pkl")
+    ));
+    let o = mcp(&[
+        "import",
+        "--format",
+        "lire",
+        "--input",
+        &p("bad.pkl"),
+        "--out",
+        &p("bad.npz"),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("expected a dict of arrays"));
+}
