@@ -22,10 +22,10 @@ pub struct BenchBridgeArgs {
     #[arg(long, default_value_t = 4)]
     envs_per_worker: usize,
     /// Batched steps per measurement (episodes reset every 500).
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 1000)]
     steps: usize,
-    /// Measurements of each side, alternated; the median is reported.
-    #[arg(long, default_value_t = 3)]
+    /// Measurements of each side, alternated; medians are reported.
+    #[arg(long, default_value_t = 7)]
     repeats: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -78,6 +78,7 @@ pub fn bench_bridge(a: BenchBridgeArgs) -> Result<()> {
 
     let mut bridge = Vec::new();
     let mut plain = Vec::new();
+    let mut ratios = Vec::new();
     for r in 0..a.repeats {
         let b = run_pool(&mut pool, &actions, a.seed)?;
         let events = run_module(
@@ -103,6 +104,7 @@ pub fn bench_bridge(a: BenchBridgeArgs) -> Result<()> {
         );
         bridge.push(b);
         plain.push(p);
+        ratios.push(b / p);
     }
     drop(pool);
 
@@ -119,11 +121,12 @@ pub fn bench_bridge(a: BenchBridgeArgs) -> Result<()> {
     drop(par_pool);
     let _ = std::fs::remove_dir_all(&dir);
 
-    let (b, p) = (median(bridge), median(plain));
+    // Adjacent runs share the machine's state, so the median of their ratios is steadier
+    // than the ratio of medians on a machine whose speed drifts.
+    let (b, p, ratio) = (median(bridge), median(plain), median(ratios));
     println!(
-        "median over {} runs: bridge {b:.0} env steps/s ({k} envs, 1 worker), plain python {p:.0}, ratio {:.3}; {w} workers × {k} envs: {parallel:.0} env steps/s",
-        a.repeats,
-        b / p
+        "median over {} runs: bridge {b:.0} env steps/s ({k} envs, 1 worker), plain python {p:.0}, ratio {ratio:.3}; {w} workers × {k} envs: {parallel:.0} env steps/s",
+        a.repeats
     );
     let Some(fields) = json!({
         "task": a.task,
@@ -132,7 +135,7 @@ pub fn bench_bridge(a: BenchBridgeArgs) -> Result<()> {
         "repeats": a.repeats,
         "bridge_steps_per_s": b.round(),
         "python_steps_per_s": p.round(),
-        "ratio": (b / p * 1000.0).round() / 1000.0,
+        "ratio": (ratio * 1000.0).round() / 1000.0,
         "parallel_workers": w,
         "parallel_steps_per_s": parallel.round(),
     })

@@ -1,5 +1,7 @@
 //! The `mcp` binary end to end on real Meta-World data (requires deploy/setup.sh's .venv).
 
+#![allow(clippy::unwrap_used)] // tests fail loudly by design
+
 use std::path::Path;
 use std::process::{Command, Output};
 

@@ -1,5 +1,7 @@
 //! Corrupted, truncated and inconsistent files each get their specific error; never a panic.
 
+#![allow(clippy::unwrap_used)] // tests fail loudly by design
+
 use std::path::{Path, PathBuf};
 
 use mcp_dataset::{DataError, Dataset, PrefSampling, Preferences, Problem};
@@ -20,7 +22,7 @@ enum Arr {
     U8(Array1<u8>),
     I64(Array1<i64>),
     I64x0(i64),
-    I64Arr(Array1<i64>),
+    I64Vec(Array1<i64>),
 }
 
 fn write(path: &Path, fields: &[(&str, Arr)]) {
@@ -33,7 +35,7 @@ fn write(path: &Path, fields: &[(&str, Arr)]) {
             Arr::I32x2(a) => w.add_array(*name, a),
             Arr::Bool(a) => w.add_array(*name, a),
             Arr::U8(a) => w.add_array(*name, a),
-            Arr::I64(a) | Arr::I64Arr(a) => w.add_array(*name, a),
+            Arr::I64(a) | Arr::I64Vec(a) => w.add_array(*name, a),
             Arr::I64x0(v) => w.add_array(*name, &arr0(*v)),
         }
         .unwrap();
@@ -79,7 +81,7 @@ fn fields() -> Vec<(&'static str, Arr)> {
         (
             "success",
             Arr::Bool(Array1::from_shape_fn(N, |i| {
-                i >= EP && i < 2 * EP && i % EP > 20
+                (EP..2 * EP).contains(&i) && i % EP > 20
             })),
         ),
         ("episode_ids", Arr::I64(ids)),
@@ -418,7 +420,7 @@ fn preference_files_are_checked_against_the_dataset() {
             vec![0],
             vec![0],
             vec![1.0],
-            Arr::I64Arr(Array1::from(vec![5, 5])),
+            Arr::I64Vec(Array1::from(vec![5, 5])),
         ),
         "segment_len",
         &|p| matches!(p, Problem::Shape { .. }),

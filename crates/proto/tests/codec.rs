@@ -1,5 +1,7 @@
 //! Round trips, and decoding garbage: never a panic, always a typed error.
 
+#![allow(clippy::unwrap_used)] // tests fail loudly by design
+
 use std::collections::BTreeMap;
 
 use mcp_proto::*;

@@ -1,7 +1,6 @@
 use std::collections::VecDeque;
-use std::io::{BufRead, BufReader, BufWriter};
-use std::process::{Child, ChildStdin, Stdio};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
+use std::io::{self, BufRead, BufReader, BufWriter, Read};
+use std::process::{Child, ChildStdin, ChildStdout, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -52,11 +51,44 @@ impl StepBatch {
     }
 }
 
+/// The worker's stdout, read with a deadline: each read first `poll`s the pipe until the
+/// deadline, so a hung worker surfaces as `TimedOut` without a reader thread (one fewer
+/// thread wake-up per round trip than a thread + channel).
+struct DeadlineReader {
+    inner: ChildStdout,
+    deadline: Instant,
+}
+
+impl Read for DeadlineReader {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        use rustix::event::{PollFd, PollFlags, Timespec, poll};
+        loop {
+            let left = self.deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(io::Error::new(
+                    io::ErrorKind::TimedOut,
+                    "worker reply deadline passed",
+                ));
+            }
+            let ts = Timespec {
+                tv_sec: left.as_secs() as i64,
+                tv_nsec: i64::from(left.subsec_nanos()),
+            };
+            let mut fds = [PollFd::new(&self.inner, PollFlags::IN)];
+            match poll(&mut fds, Some(&ts)) {
+                Ok(0) | Err(rustix::io::Errno::INTR) => {}
+                Ok(_) => return self.inner.read(buf),
+                Err(e) => return Err(e.into()),
+            }
+        }
+    }
+}
+
 /// A running worker process.
 struct Proc {
     child: Child,
     stdin: BufWriter<ChildStdin>,
-    frames: Receiver<Result<Frame, FrameError>>,
+    stdout: BufReader<DeadlineReader>,
     stderr_tail: Arc<Mutex<VecDeque<String>>>,
     pid: u32,
     broken: bool,
@@ -80,23 +112,13 @@ impl Proc {
                 (Some(i), Some(o), Some(e)) => (i, o, e),
                 _ => unreachable!("all three pipes were requested"),
             };
-        let (tx, frames) = mpsc::channel();
-        std::thread::Builder::new()
-            .name(format!("sim-worker-{pid}-out"))
-            .spawn(move || {
-                let mut r = BufReader::with_capacity(1 << 16, stdout);
-                loop {
-                    let f = read_frame(&mut r);
-                    let stop = f.is_err();
-                    if tx.send(f).is_err() || stop {
-                        break;
-                    }
-                }
-            })
-            .map_err(|source| BridgeError::Spawn {
-                python: cfg.python.clone(),
-                source,
-            })?;
+        let stdout = BufReader::with_capacity(
+            1 << 16,
+            DeadlineReader {
+                inner: stdout,
+                deadline: Instant::now(),
+            },
+        );
         let stderr_tail = Arc::new(Mutex::new(VecDeque::new()));
         let tail = stderr_tail.clone();
         std::thread::Builder::new()
@@ -121,7 +143,7 @@ impl Proc {
         Ok(Self {
             child,
             stdin: BufWriter::new(stdin),
-            frames,
+            stdout,
             stderr_tail,
             pid,
             broken: false,
@@ -173,9 +195,10 @@ impl Proc {
         if self.broken {
             return Err(BridgeError::Broken { pid: self.pid });
         }
-        match self.frames.recv_timeout(timeout) {
-            Ok(Ok(frame)) => Ok(frame),
-            Ok(Err(FrameError::Malformed(detail))) => {
+        self.stdout.get_mut().deadline = Instant::now() + timeout;
+        match read_frame(&mut self.stdout) {
+            Ok(frame) => Ok(frame),
+            Err(FrameError::Malformed(detail)) => {
                 self.broken = true;
                 self.kill();
                 Err(BridgeError::MalformedFrame {
@@ -183,10 +206,7 @@ impl Proc {
                     detail,
                 })
             }
-            Ok(Err(FrameError::Eof | FrameError::Io(_))) | Err(RecvTimeoutError::Disconnected) => {
-                Err(self.died(op))
-            }
-            Err(RecvTimeoutError::Timeout) => {
+            Err(FrameError::Io(e)) if e.kind() == io::ErrorKind::TimedOut => {
                 self.broken = true;
                 self.kill();
                 Err(BridgeError::Timeout {
@@ -195,6 +215,7 @@ impl Proc {
                     pid: self.pid,
                 })
             }
+            Err(FrameError::Eof | FrameError::Io(_)) => Err(self.died(op)),
         }
     }
 

@@ -1,5 +1,7 @@
 //! Real Meta-World through the bridge (requires `deploy/setup.sh`'s .venv).
 
+#![allow(clippy::unwrap_used)] // tests fail loudly by design
+
 use std::path::Path;
 use std::time::Duration;
 

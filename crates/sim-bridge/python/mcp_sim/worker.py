@@ -69,6 +69,7 @@ class Worker:
         self.obs_dim = e0.obs_dim
         self.act_dim = int(e0.act_low.shape[0])
         self.np = np
+        self.act_low, self.act_high = e0.act_low, e0.act_high
         return {
             "op": "opened",
             "env_id": self.env_id,
@@ -110,17 +111,19 @@ class Worker:
             bad = int(np.argwhere(~np.isfinite(actions))[0][0])
             return _bad(f"non-finite action for env {bad}")
         active = header.get("active")
+        actions = np.clip(actions, self.act_low, self.act_high)
         obs = np.zeros((k, self.obs_dim), dtype=np.float32)
         rew = np.zeros(k, dtype=np.float64)
         flags = np.zeros((3, k), dtype=np.uint8)
-        for i, env in enumerate(self.envs):
-            if active is not None and i not in active:
-                continue
-            a = np.clip(actions[i], env.act_low, env.act_high)
-            o, r, term, trunc, succ = env.step(a)
+        for i in range(k) if active is None else active:
+            if not isinstance(i, int) or not 0 <= i < k:
+                return _bad(f"active env {i!r} out of range")
+            o, r, term, trunc, succ = self.envs[i].step(actions[i])
             obs[i] = o
             rew[i] = r
-            flags[0, i], flags[1, i], flags[2, i] = term, trunc, succ
+            flags[0, i] = term
+            flags[1, i] = trunc
+            flags[2, i] = succ
         return {"op": "stepped"}, obs.tobytes() + rew.tobytes() + flags.tobytes()
 
     def close(self):
