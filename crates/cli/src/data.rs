@@ -173,6 +173,10 @@ pub struct InspectArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
+    /// Also write the statistics as a flat results file (SPEC §9), e.g.
+    /// docs/results/dataset-drawer-open.json.
+    #[arg(long)]
+    results: Option<PathBuf>,
 }
 
 pub fn inspect(a: InspectArgs) -> Result<()> {
