@@ -186,6 +186,20 @@ pub fn inspect(a: InspectArgs) -> Result<()> {
         .as_ref()
         .map(|p| Preferences::load(p, &data))
         .transpose()?;
+    if let Some(out) = &a.results {
+        let mut flat = serde_json::Map::new();
+        let mut add = |prefix: &str, v: Value| {
+            for (k, v) in v.as_object().into_iter().flatten() {
+                flat.insert(format!("{prefix}{k}"), v.clone());
+            }
+        };
+        add("", serde_json::to_value(data.stats())?);
+        if let Some(p) = &prefs {
+            add("prefs_", serde_json::to_value(p.stats())?);
+        }
+        crate::results::write(out, flat)?;
+        println!("wrote {}", out.display());
+    }
     if a.json {
         let mut v = serde_json::json!({ "dataset": data.stats() });
         if let Some(p) = &prefs {
