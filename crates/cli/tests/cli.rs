@@ -105,29 +105,20 @@ fn generation_is_deterministic_validated_and_summarised() {
         serde_json::from_str(&std::fs::read_to_string(p("a.npz") + ".json").unwrap()).unwrap();
     assert_eq!(meta["episodes_detail"].as_array().unwrap().len(), 6);
 
-    let out = ok(&[
-        "gen-prefs",
-        "--data",
-        &p("a.npz"),
-        "-n",
-        "300",
-        "--seed",
-        "1",
-        "--out",
-        &p("p1.npz"),
-    ]);
-    assert!(out.contains("pairs 300 of 25-step segments"), "{out}");
-    ok(&[
-        "gen-prefs",
-        "--data",
-        &p("a.npz"),
-        "-n",
-        "300",
-        "--seed",
-        "1",
-        "--out",
-        &p("p2.npz"),
-    ]);
+    for name in ["p1.npz", "p2.npz"] {
+        let out = ok(&[
+            "gen-prefs",
+            "--data",
+            &p("a.npz"),
+            "-n",
+            "300",
+            "--seed",
+            "1",
+            "--out",
+            &p(name),
+        ]);
+        assert!(out.contains("pairs 300 of 25-step segments"), "{out}");
+    }
     let (p1, p2) = (
         Preferences::load(p("p1.npz"), &a).unwrap(),
         Preferences::load(p("p2.npz"), &a).unwrap(),

@@ -73,7 +73,34 @@ def resolve(name: str) -> tuple[str, str]:
     )
 
 
-class MetaWorldEnv:
+class _Episodic:
+    """Episode bookkeeping shared by every env kind: the horizon truncates, a finished
+    episode must be reset before it is stepped again."""
+
+    horizon: int
+    env = None
+    t = 0
+    done = True
+
+    def _begin(self, obs) -> np.ndarray:
+        self.t = 0
+        self.done = False
+        return np.asarray(obs).reshape(-1)
+
+    def step(self, action: np.ndarray):
+        if self.done:
+            raise EpisodeOver("step after the end of an episode; reset this env first")
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.t += 1
+        truncated = bool(truncated) or self.t >= self.horizon
+        self.done = bool(terminated) or truncated
+        return np.asarray(obs).reshape(-1), float(reward), bool(terminated), truncated, bool(info.get("success", False))
+
+    def close(self):
+        self.env.close()
+
+
+class MetaWorldEnv(_Episodic):
     """One Meta-World v3 task with goal-observable 39-d observations.
 
     `reset(seed)` draws object and goal positions from `seed` alone, so the same seed gives
@@ -93,30 +120,13 @@ class MetaWorldEnv:
         self.obs_dim = int(self.env.observation_space.shape[0])
         self.act_low = self.env.action_space.low.astype(np.float32)
         self.act_high = self.env.action_space.high.astype(np.float32)
-        self.t = 0
-        self.done = True
 
     def reset(self, seed: int) -> np.ndarray:
         self.env.seed(int(seed))
-        obs, _ = self.env.reset()
-        self.t = 0
-        self.done = False
-        return obs
-
-    def step(self, action: np.ndarray):
-        if self.done:
-            raise EpisodeOver("step after the end of an episode; reset this env first")
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.t += 1
-        truncated = bool(truncated) or self.t >= self.horizon
-        self.done = bool(terminated) or truncated
-        return obs, float(reward), bool(terminated), truncated, bool(info.get("success", 0.0))
-
-    def close(self):
-        self.env.close()
+        return self._begin(self.env.reset()[0])
 
 
-class GymEnv:
+class GymEnv(_Episodic):
     """Any registered gymnasium environment with a Box action space."""
 
     def __init__(self, env_id: str):
@@ -130,26 +140,9 @@ class GymEnv:
         self.obs_dim = int(np.prod(self.env.observation_space.shape))
         self.act_low = space.low.astype(np.float32)
         self.act_high = space.high.astype(np.float32)
-        self.t = 0
-        self.done = True
 
     def reset(self, seed: int) -> np.ndarray:
-        obs, _ = self.env.reset(seed=int(seed))
-        self.t = 0
-        self.done = False
-        return np.asarray(obs).reshape(-1)
-
-    def step(self, action: np.ndarray):
-        if self.done:
-            raise EpisodeOver("step after the end of an episode; reset this env first")
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.t += 1
-        truncated = bool(truncated) or self.t >= self.horizon
-        self.done = bool(terminated) or truncated
-        return np.asarray(obs).reshape(-1), float(reward), bool(terminated), truncated, bool(info.get("success", False))
-
-    def close(self):
-        self.env.close()
+        return self._begin(self.env.reset(seed=int(seed))[0])
 
 
 def make(name: str):
