@@ -245,3 +245,73 @@ with h5py.File({h5:?}, "w") as f:
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("expected a dict of arrays"));
 }
+
+/// Child pids of `pid`, from /proc.
+fn children(pid: u32) -> Vec<u32> {
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|p| {
+            std::fs::read_to_string(format!("/proc/{p}/stat"))
+                .ok()
+                .and_then(|s| {
+                    s.rsplit(')')
+                        .next()?
+                        .split_whitespace()
+                        .nth(1)?
+                        .parse::<u32>()
+                        .ok()
+                })
+                == Some(pid)
+        })
+        .collect()
+}
+
+#[test]
+fn ctrl_c_on_the_parent_leaves_no_workers_behind() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("b.json").display().to_string();
+    let mut parent = Command::new(env!("CARGO_BIN_EXE_mcp"))
+        .args([
+            "bench-bridge",
+            "--steps",
+            "1000000",
+            "--repeats",
+            "1",
+            "--out",
+            &out,
+        ])
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = parent.id();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    let workers = loop {
+        let c = children(pid);
+        if !c.is_empty() {
+            break c;
+        }
+        assert!(std::time::Instant::now() < deadline, "no worker started");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    assert!(
+        Command::new("kill")
+            .args(["-INT", &pid.to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    parent.wait().unwrap();
+    let gone = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    while workers
+        .iter()
+        .any(|w| Path::new(&format!("/proc/{w}")).exists())
+    {
+        assert!(
+            std::time::Instant::now() < gone,
+            "workers {workers:?} outlived their parent"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
