@@ -57,8 +57,10 @@ fn run_pool(pool: &mut EnvPool, actions: &Array3<f32>, seed: u64) -> Result<f64>
             pool.reset_envs(&envs, &seeds)?;
         }
         let row = actions.slice(ndarray::s![t, .., ..]);
-        let flat: Vec<f32> = row.iter().copied().collect();
-        pool.step(&flat, None)?;
+        pool.step(
+            row.as_slice().context("action array is not contiguous")?,
+            None,
+        )?;
     }
     Ok((steps * n) as f64 / t0.elapsed().as_secs_f64())
 }
@@ -70,8 +72,8 @@ pub fn bench_bridge(a: BenchBridgeArgs) -> Result<()> {
     let mut pool = EnvPool::spawn(&cfg, &a.task, 1, k)?;
     let act_dim = pool.info().act_dim;
     let actions = Array3::from_shape_fn((a.steps, k, act_dim), |_| rng.random_range(-1.0f32..1.0));
-    let dir = tempfile_dir()?;
-    let npy = dir.join("actions.npy");
+    let dir = tempfile::tempdir().context("creating a temporary directory")?;
+    let npy = dir.path().join("actions.npy");
     actions
         .write_npy(std::fs::File::create(&npy)?)
         .context("writing the action file")?;
@@ -119,7 +121,6 @@ pub fn bench_bridge(a: BenchBridgeArgs) -> Result<()> {
             .collect::<Result<_>>()?,
     );
     drop(par_pool);
-    let _ = std::fs::remove_dir_all(&dir);
 
     // Adjacent runs share the machine's state, so the median of their ratios is steadier
     // than the ratio of medians on a machine whose speed drifts.
@@ -146,10 +147,4 @@ pub fn bench_bridge(a: BenchBridgeArgs) -> Result<()> {
     results::write(&a.out, fields)?;
     println!("wrote {}", a.out.display());
     Ok(())
-}
-
-fn tempfile_dir() -> Result<PathBuf> {
-    let dir = std::env::temp_dir().join(format!("mcp-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir)?;
-    Ok(dir)
 }

@@ -192,8 +192,7 @@ impl Dataset {
         let mut ar = npz::Archive::open(path)?;
         let p = ar.path().to_owned();
 
-        let obs = ar.read("observations")?;
-        obs.expect_shape(&p, &[None, None])?;
+        let obs = ar.read("observations", &[None, None])?;
         let (n, d) = (obs.shape[0], obs.shape[1]);
         if n == 0 || d == 0 {
             return Err(field_err(
@@ -205,8 +204,7 @@ impl Dataset {
                 },
             ));
         }
-        let act = ar.read("actions")?;
-        act.expect_shape(&p, &[Some(n), None])?;
+        let act = ar.read("actions", &[Some(n), None])?;
         let a = act.shape[1];
         if a == 0 {
             return Err(field_err(
@@ -218,22 +216,12 @@ impl Dataset {
                 },
             ));
         }
-        let rew = ar.read("rewards")?;
-        rew.expect_shape(&p, &[Some(n)])?;
-        let next = ar.read("next_observations")?;
-        next.expect_shape(&p, &[Some(n), Some(d)])?;
-        let term = ar.read("terminals")?;
-        term.expect_shape(&p, &[Some(n)])?;
-        let tout = ar.read("timeouts")?;
-        tout.expect_shape(&p, &[Some(n)])?;
-        let success = ar.read_opt("success")?;
-        if let Some(s) = &success {
-            s.expect_shape(&p, &[Some(n)])?;
-        }
-        let ids = ar.read_opt("episode_ids")?;
-        if let Some(s) = &ids {
-            s.expect_shape(&p, &[Some(n)])?;
-        }
+        let rew = ar.read("rewards", &[Some(n)])?;
+        let next = ar.read("next_observations", &[Some(n), Some(d)])?;
+        let term = ar.read("terminals", &[Some(n)])?;
+        let tout = ar.read("timeouts", &[Some(n)])?;
+        let success = ar.read_opt("success", &[Some(n)])?;
+        let ids = ar.read_opt("episode_ids", &[Some(n)])?;
 
         let observations = obs.floats(&p)?;
         let actions = act.floats(&p)?;

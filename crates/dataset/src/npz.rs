@@ -108,8 +108,29 @@ impl Archive {
             .map(str::to_owned)
     }
 
-    /// Reads a field; `Ok(None)` if it is absent.
-    pub fn read_opt(&mut self, field: &str) -> Result<Option<Field>, DataError> {
+    /// Reads a field of the shape `want` (`None` entries match any size); `Ok(None)` if it
+    /// is absent.
+    pub fn read_opt(
+        &mut self,
+        field: &str,
+        want: &[Option<usize>],
+    ) -> Result<Option<Field>, DataError> {
+        let f = self.read_any_opt(field)?;
+        if let Some(f) = &f {
+            f.expect_shape(&self.path, want)?;
+        }
+        Ok(f)
+    }
+
+    /// Reads a required field of the shape `want`.
+    pub fn read(&mut self, field: &str, want: &[Option<usize>]) -> Result<Field, DataError> {
+        let f = self.read_any(field)?;
+        f.expect_shape(&self.path, want)?;
+        Ok(f)
+    }
+
+    /// Reads a field of any shape; `Ok(None)` if it is absent.
+    fn read_any_opt(&mut self, field: &str) -> Result<Option<Field>, DataError> {
         let Some(entry) = self.entry_name(field) else {
             return Ok(None);
         };
@@ -208,9 +229,9 @@ impl Archive {
         }))
     }
 
-    /// Reads a required field.
-    pub fn read(&mut self, field: &str) -> Result<Field, DataError> {
-        match self.read_opt(field)? {
+    /// Reads a required field of any shape.
+    pub fn read_any(&mut self, field: &str) -> Result<Field, DataError> {
+        match self.read_any_opt(field)? {
             Some(f) => Ok(f),
             None => Err(field_err(
                 &self.path,
@@ -229,7 +250,7 @@ impl Field {
     }
 
     /// Requires a shape; `None` entries match any size.
-    pub fn expect_shape(&self, path: &Path, want: &[Option<usize>]) -> Result<(), DataError> {
+    fn expect_shape(&self, path: &Path, want: &[Option<usize>]) -> Result<(), DataError> {
         let ok = self.shape.len() == want.len()
             && self
                 .shape

@@ -136,8 +136,7 @@ impl Preferences {
     pub fn load(path: impl AsRef<Path>, data: &Dataset) -> Result<Self, DataError> {
         let mut ar = npz::Archive::open(path.as_ref())?;
         let p = ar.path().to_owned();
-        let i0 = ar.read("idx0")?;
-        i0.expect_shape(&p, &[None])?;
+        let i0 = ar.read("idx0", &[None])?;
         let n = i0.shape[0];
         if n == 0 {
             return Err(field_err(
@@ -149,11 +148,9 @@ impl Preferences {
                 },
             ));
         }
-        let i1 = ar.read("idx1")?;
-        i1.expect_shape(&p, &[Some(n)])?;
-        let lab = ar.read("labels")?;
-        lab.expect_shape(&p, &[Some(n)])?;
-        let sl = ar.read("segment_len")?;
+        let i1 = ar.read("idx1", &[Some(n)])?;
+        let lab = ar.read("labels", &[Some(n)])?;
+        let sl = ar.read_any("segment_len")?;
         if !(sl.shape.is_empty() || sl.shape == [1]) {
             return Err(field_err(
                 &p,

@@ -219,6 +219,15 @@ impl Proc {
         }
     }
 
+    /// Reads the reply to `op`, turning an `error` reply into its typed error.
+    fn recv_reply(&mut self, op: &str, timeout: Duration) -> Result<Frame> {
+        let frame = self.recv(op, timeout)?;
+        if frame.op() == "error" {
+            return Err(reply_error(op, &frame));
+        }
+        Ok(frame)
+    }
+
     fn kill(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
@@ -234,6 +243,7 @@ impl Proc {
             }
             std::thread::sleep(Duration::from_millis(5));
         }
+        // Not `self.kill()`: stdin has been moved out of `self` above.
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
@@ -334,8 +344,7 @@ impl SimWorker {
             .collect::<Result<Vec<_>>>()?;
         let mut out = Vec::with_capacity(workers);
         for mut proc in procs {
-            handshake(&mut proc, cfg)?;
-            let info = open(&mut proc, cfg, env, num_envs)?;
+            let info = ready(&mut proc, cfg, env, num_envs)?;
             out.push(SimWorker {
                 cfg: cfg.clone(),
                 env: env.to_owned(),
@@ -369,8 +378,7 @@ impl SimWorker {
         }
         self.step_in_flight = false;
         let mut proc = Proc::spawn(&self.cfg)?;
-        handshake(&mut proc, &self.cfg)?;
-        let info = open(&mut proc, &self.cfg, &self.env, self.num_envs)?;
+        let info = ready(&mut proc, &self.cfg, &self.env, self.num_envs)?;
         if info != self.info {
             return Err(BridgeError::Usage(format!(
                 "restarted worker reports {info:?}, previously {:?}",
@@ -389,11 +397,7 @@ impl SimWorker {
         let timeout = self.cfg.op_timeout;
         let proc = self.proc()?;
         proc.send(op, &header, payload)?;
-        let frame = proc.recv(op, timeout)?;
-        if frame.op() == "error" {
-            return Err(reply_error(op, &frame));
-        }
-        Ok(frame)
+        proc.recv_reply(op, timeout)
     }
 
     /// Sends an arbitrary request and returns the reply header. For protocol tests: it can
@@ -475,10 +479,7 @@ impl SimWorker {
         }
         self.step_in_flight = false;
         let timeout = self.cfg.op_timeout;
-        let frame = self.proc()?.recv("step", timeout)?;
-        if frame.op() == "error" {
-            return Err(reply_error("step", &frame));
-        }
+        let frame = self.proc()?.recv_reply("step", timeout)?;
         let (k, d) = (self.num_envs, self.info.obs_dim);
         let p = &frame.payload;
         let pid = self.pid().unwrap_or(0);
@@ -548,11 +549,14 @@ fn f32s(bytes: &[u8], n: usize) -> Option<Vec<f32>> {
     })
 }
 
+/// Waits for a started worker's hello, then opens its environments.
+fn ready(proc: &mut Proc, cfg: &BridgeConfig, env: &str, num_envs: usize) -> Result<EnvInfo> {
+    handshake(proc, cfg)?;
+    open(proc, cfg, env, num_envs)
+}
+
 fn handshake(proc: &mut Proc, cfg: &BridgeConfig) -> Result<()> {
-    let hello = proc.recv("start-up", cfg.startup_timeout)?;
-    if hello.op() == "error" {
-        return Err(reply_error("start-up", &hello));
-    }
+    let hello = proc.recv_reply("start-up", cfg.startup_timeout)?;
     let found = hello
         .header
         .get("protocol")
@@ -574,10 +578,7 @@ fn open(proc: &mut Proc, cfg: &BridgeConfig, env: &str, num_envs: usize) -> Resu
         &json!({"op": "open", "env": env, "num_envs": num_envs}),
         &[],
     )?;
-    let f = proc.recv("open", cfg.startup_timeout)?;
-    if f.op() == "error" {
-        return Err(reply_error("open", &f));
-    }
+    let f = proc.recv_reply("open", cfg.startup_timeout)?;
     let h = &f.header;
     let num = |k: &str| h.get(k).and_then(Value::as_u64).map(|v| v as usize);
     let floats = |k: &str| {

@@ -114,6 +114,8 @@ def run_episode(job):
     progress = i / max(cfg.episodes - 1, 1)
     noise = cfg.noise_max + (cfg.noise_min - cfg.noise_max) * progress
     noise = float(np.clip(noise * rng.uniform(0.7, 1.3), 0.0, 2.0))
+    if mode != "expert":
+        noise = 0.1  # only the expert follows the schedule; the failure modes add a little
     detail = {}
     policy = expert
     if mode == "other_task":
@@ -121,21 +123,17 @@ def run_episode(job):
         name = choices[rng.integers(len(choices))]
         policy = _other(name)
         detail["policy"] = name
-        noise = 0.1
     bias = np.zeros(4)
     if mode == "biased":
         bias[:3] = rng.uniform(-0.6, 0.6, size=3)
-        noise = 0.1
         detail["bias"] = [round(float(b), 3) for b in bias[:3]]
     stop_at = int(rng.integers(10, 120)) if mode == "stop_short" else None
     delay = int(rng.integers(3, 11)) if mode == "delayed" else 0
     if stop_at is not None:
         detail["stop_at"] = stop_at
-        noise = 0.1
     if mode == "delayed":
         detail["delay"] = delay
-        noise = 0.1
-    if mode in ("expert", "other_task", "biased", "stop_short", "delayed"):
+    if mode != "random":
         detail["noise"] = round(noise, 3)
 
     horizon = env.horizon
@@ -152,12 +150,12 @@ def run_episode(job):
         if mode == "random":
             a = rng.uniform(-1.0, 1.0, size=4)
         else:
-            seen = history[max(0, len(history) - 1 - delay)]
-            # A copy: some scripted policies (door-open) edit the observation in place.
-            a = np.asarray(policy.get_action(seen.copy()), dtype=np.float64)
             if stop_at is not None and t >= stop_at:
                 a = np.array([0.0, 0.0, 0.0, grip])
             else:
+                seen = history[max(0, len(history) - 1 - delay)]
+                # A copy: some scripted policies (door-open) edit the observation in place.
+                a = np.asarray(policy.get_action(seen.copy()), dtype=np.float64)
                 grip = a[3]
             a = a + bias + noise * rng.standard_normal(4)
         a = np.clip(a, -1.0, 1.0).astype(np.float32)
