@@ -235,6 +235,17 @@ fn bad_requests_are_rejected_and_the_worker_keeps_serving() {
             "{h}: {err}"
         );
     }
+    // A rejected step changes nothing: env 0 must not advance when env 9 is out of range.
+    w.reset(&[0, 1]).unwrap();
+    let zero = vec![0u8; 2 * 4 * 4];
+    let err = w
+        .raw_request(json!({"op": "step", "active": [0, 9]}), &zero)
+        .unwrap_err();
+    assert!(matches!(err, BridgeError::Rejected { .. }), "{err}");
+    let mut fresh = SimWorker::spawn(&cfg(), "drawer-open", 2).unwrap();
+    fresh.reset(&[0, 1]).unwrap();
+    let moves = vec![0.5f32; 8];
+    assert_eq!(w.step(&moves).unwrap().obs, fresh.step(&moves).unwrap().obs);
     let nan = [f32::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
     assert!(matches!(w.step(&nan), Err(BridgeError::Rejected { .. })));
     assert_eq!(w.step(&[0.0; 8]).unwrap().reward.len(), 2);

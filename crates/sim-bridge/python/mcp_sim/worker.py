@@ -111,13 +111,16 @@ class Worker:
             bad = int(np.argwhere(~np.isfinite(actions))[0][0])
             return _bad(f"non-finite action for env {bad}")
         active = header.get("active")
+        if active is None:
+            active = range(k)
+        elif not isinstance(active, list) or not all(isinstance(i, int) and 0 <= i < k for i in active):
+            # Checked before stepping anything, so a rejected request changes no env.
+            return _bad(f"`active` must list env indices in [0, {k})")
         actions = np.clip(actions, self.act_low, self.act_high)
         obs = np.zeros((k, self.obs_dim), dtype=np.float32)
         rew = np.zeros(k, dtype=np.float64)
         flags = np.zeros((3, k), dtype=np.uint8)
-        for i in range(k) if active is None else active:
-            if not isinstance(i, int) or not 0 <= i < k:
-                return _bad(f"active env {i!r} out of range")
+        for i in active:
             o, r, term, trunc, succ = self.envs[i].step(actions[i])
             obs[i] = o
             rew[i] = r
