@@ -2,8 +2,11 @@
 
 mod bench;
 mod data;
+mod evaluate;
+mod learner_bench;
 mod pyrun;
 mod results;
+mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -31,6 +34,30 @@ enum Command {
     Import(data::ImportArgs),
     /// Benchmark env steps/s through the sim-bridge against a plain Python loop.
     BenchBridge(bench::BenchBridgeArgs),
+    /// Train one MCP run (a learner node); publishes snapshots and metrics with --router.
+    Train(train::TrainArgs),
+    /// Evaluate policy snapshots in simulation (SPEC §5).
+    Eval(evaluate::EvalArgs),
+    /// Run a zenoh router (every other node connects to it as a client).
+    Router(RouterArgs),
+    /// Benchmark MCP gradient steps/s (model vs policy update) and pre-training times.
+    BenchLearner(learner_bench::BenchLearnerArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct RouterArgs {
+    /// Endpoint to listen on.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    listen: String,
+}
+
+fn router(a: RouterArgs) -> Result<()> {
+    let _session = mcp_bus::open_router(&a.listen)?;
+    println!("router listening on {}", a.listen);
+    // Route until killed (SIGINT/SIGTERM end the process; the session closes with it).
+    loop {
+        std::thread::park();
+    }
 }
 
 fn main() -> Result<()> {
@@ -47,5 +74,9 @@ fn main() -> Result<()> {
         Command::Inspect(a) => data::inspect(a),
         Command::Import(a) => data::import(a),
         Command::BenchBridge(a) => bench::bench_bridge(a),
+        Command::Train(a) => train::train(a),
+        Command::Eval(a) => evaluate::eval(a),
+        Command::Router(a) => router(a),
+        Command::BenchLearner(a) => learner_bench::bench_learner(a),
     }
 }

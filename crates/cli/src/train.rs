@@ -1,0 +1,276 @@
+//! `mcp train`: one learner run — steps 1–2 (cached in the run dir), then the MCP loop with
+//! progress, scheduled snapshots kept on disk, checkpoints, `--resume`, and (with `--router`)
+//! snapshots and metrics published over Zenoh.
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use mcp_dataset::{Dataset, Preferences};
+use mcp_learner::checkpoint::{load_pretrained, save_pretrained};
+use mcp_learner::data::TrainData;
+use mcp_learner::device::{backend_name, training_device};
+use mcp_learner::progress::Progress;
+use mcp_learner::snapshot::make_snapshot;
+use mcp_learner::{LearnerConfig, Mcp, pretrain};
+use mcp_proto::keys::Id;
+use mcp_proto::msg::{PolicySnapshot, TrainingMetrics};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Args, Debug, Clone)]
+pub struct TrainArgs {
+    /// Dataset (.npz, D4RL keys).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Preference pairs (.npz) over that dataset.
+    #[arg(long)]
+    pub prefs: PathBuf,
+    /// Task the data comes from (a Meta-World name); read from `<data>.json` when omitted.
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Run directory: config, pretrained models, checkpoints, snapshots, metrics.
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// Run id on the bus (default: the run directory's name).
+    #[arg(long)]
+    pub run_id: Option<String>,
+    /// TOML config (fields it names replace the paper defaults for the task).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override one config field, e.g. `--set mcp.lambda1=3` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Shorthands for `--set seed=N` and `--set mcp.steps=N`.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Snapshot (and evaluation-schedule) period, in steps.
+    #[arg(long, default_value_t = 5000)]
+    pub snapshot_every: u64,
+    #[arg(long, default_value_t = 5000)]
+    pub checkpoint_every: u64,
+    /// Continue from the run directory's checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Zenoh router to publish to (e.g. `tcp/127.0.0.1:7447`); none: local files only.
+    #[arg(long)]
+    pub router: Option<String>,
+    /// After training, keep answering snapshot queries this many seconds (late evaluators).
+    #[arg(long, default_value_t = 0)]
+    pub linger: u64,
+    /// Stop (as if killed) after this many steps of this process — for tests of `--resume`.
+    #[arg(long, hide = true)]
+    pub stop_after: Option<u64>,
+}
+
+struct Bar {
+    bar: Option<ProgressBar>,
+}
+
+impl Progress for Bar {
+    fn update(&mut self, phase: &str, done: u64, total: u64, msg: &str) {
+        let bar = self.bar.get_or_insert_with(|| {
+            let b = ProgressBar::new(total).with_style(
+                ProgressStyle::with_template("{spinner} {prefix:>9} [{bar:25}] {pos}/{len} {per_sec} ETA {eta} {msg}")
+                    .unwrap_or_else(|_| ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+            );
+            b.set_prefix(phase.to_string());
+            b
+        });
+        bar.set_length(total);
+        bar.set_position(done);
+        bar.set_message(msg.to_string());
+    }
+
+    fn finish(&mut self, _phase: &str) {
+        if let Some(b) = self.bar.take() {
+            b.finish();
+        }
+    }
+}
+
+fn task_of(a: &TrainArgs) -> Result<String> {
+    if let Some(t) = &a.task {
+        return Ok(t.clone());
+    }
+    let summary = PathBuf::from(format!("{}.json", a.data.display()));
+    let text = std::fs::read_to_string(&summary).with_context(|| format!("no --task given and no summary {} to read it from", summary.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", summary.display()))?;
+    v.get("task").and_then(|t| t.as_str()).map(str::to_string).with_context(|| format!("{} has no `task`", summary.display()))
+}
+
+/// The run's config: saved config on resume, else Table 7 defaults for the task + TOML + `--set`.
+fn run_config(a: &TrainArgs, task: &str, dir: &Path) -> Result<LearnerConfig> {
+    let saved = dir.join("config.toml");
+    let mut sets = a.set.clone();
+    if let Some(s) = a.seed {
+        sets.push(format!("seed={s}"));
+    }
+    if let Some(s) = a.steps {
+        sets.push(format!("mcp.steps={s}"));
+    }
+    if a.resume {
+        let text = std::fs::read_to_string(&saved).with_context(|| format!("--resume: {} is missing", saved.display()))?;
+        let only_steps: Vec<String> = sets.iter().filter(|s| s.starts_with("mcp.steps=")).cloned().collect();
+        if only_steps.len() != sets.len() || a.config.is_some() {
+            bail!("--resume continues the saved config; only --steps may change it");
+        }
+        return Ok(LearnerConfig::default().apply(Some(&text), &only_steps)?);
+    }
+    let (base, known) = LearnerConfig::for_task(task);
+    if !known {
+        tracing::warn!(task, "no per-task λ in the paper's Table 7; using Table 6 defaults (λ1=1, λ2=0.01, λb=1)");
+    }
+    let text = match &a.config {
+        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
+        None => None,
+    };
+    Ok(base.apply(text.as_deref(), &sets)?)
+}
+
+/// Where scheduled snapshots are kept.
+pub fn snapshot_path(dir: &Path, step: u64) -> PathBuf {
+    dir.join("snapshots").join(format!("step-{step:09}.snap"))
+}
+
+pub fn train(a: TrainArgs) -> Result<()> {
+    let t0 = Instant::now();
+    let task = task_of(&a)?;
+    let dir = a.run_dir.clone();
+    std::fs::create_dir_all(dir.join("snapshots")).with_context(|| format!("creating {}", dir.display()))?;
+    let ckpt = dir.join("checkpoint.bin");
+    if !a.resume && ckpt.exists() {
+        bail!("{} already holds a run (checkpoint.bin); pass --resume to continue it or use a new --run-dir", dir.display());
+    }
+    let cfg = run_config(&a, &task, &dir)?;
+    let run_name = a.run_id.clone().unwrap_or_else(|| dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into()));
+    let run_id = Id::new(&run_name).with_context(|| format!("run id `{run_name}`"))?;
+    std::fs::write(dir.join("config.toml"), cfg.to_toml()).context("writing config.toml")?;
+
+    let dataset = Dataset::load(&a.data)?;
+    let prefs = Preferences::load(&a.prefs, &dataset)?;
+    let data = TrainData::new(&dataset, &prefs)?;
+    let device = training_device();
+    tracing::info!(backend = backend_name(), %task, run = %run_id, steps = cfg.mcp.steps, "learner starting");
+    let mut bus = match &a.router {
+        Some(r) => {
+            let mut b = mcp_bus::Bus::connect(r).context("connecting to the router")?;
+            b.serve_store(&run_id, dir.join("snapshots"))?;
+            Some(b)
+        }
+        None => None,
+    };
+    let mut bar = Bar { bar: None };
+
+    let pre_path = dir.join("pretrained.bin");
+    let cached = if pre_path.exists() { load_pretrained(&pre_path, &cfg, &data)? } else { None };
+    let hat = match cached {
+        Some(h) => {
+            tracing::info!("reusing r̂, P̂ from {}", pre_path.display());
+            h
+        }
+        None => {
+            let h = pretrain(&cfg, &data, &device, &mut bar)?;
+            save_pretrained(&pre_path, &cfg, &data, &h)?;
+            h
+        }
+    };
+    let report = serde_json::json!({
+        "task": task, "backend": backend_name(),
+        "data_success": data.episode_success,
+        "reward": hat.reward_report, "dynamics": hat.dynamics_report,
+    });
+    std::fs::write(dir.join("pretrain.json"), serde_json::to_string_pretty(&report)?).context("writing pretrain.json")?;
+    println!(
+        "reward MLE: holdout accuracy {} ({} pairs), {:.1} s; dynamics MLE: {} epochs, elite holdout MSE {:.4}, {:.1} s",
+        hat.reward_report.holdout_accuracy.map(|x| format!("{:.1} %", 100.0 * x)).unwrap_or_else(|| "n/a".into()),
+        hat.reward_report.holdout_pairs,
+        hat.reward_report.seconds,
+        hat.dynamics_report.epochs,
+        hat.dynamics_report.elite_mse,
+        hat.dynamics_report.seconds
+    );
+
+    let mut mcp = if a.resume && ckpt.exists() {
+        let m = Mcp::resume(cfg.clone(), data, hat, device, &ckpt)?;
+        tracing::info!(step = m.step_count(), "resumed from {}", ckpt.display());
+        m
+    } else {
+        Mcp::new(cfg.clone(), data, hat, device)?
+    };
+    let norm = mcp.data().norm.clone();
+    let total = mcp.total_steps();
+    let mut metrics_file = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
+    let publish_snapshot = |mcp: &Mcp, bus: &mut Option<mcp_bus::Bus>, step: u64| -> Result<PolicySnapshot> {
+        let scheduled = step % a.snapshot_every == 0 || step == total;
+        let snap = make_snapshot(mcp.policy(), &norm, run_id.clone(), step, scheduled, "mcp", &task)?;
+        let bytes = mcp_proto::codec::encode(&snap)?;
+        std::fs::write(snapshot_path(&dir, step), &bytes).context("writing snapshot")?;
+        if let Some(b) = bus.as_mut() {
+            b.publish_snapshot(&snap, bytes)?;
+        }
+        Ok(snap)
+    };
+    if mcp.step_count() == 0 {
+        publish_snapshot(&mcp, &mut bus, 0)?;
+    }
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template("{spinner} mcp [{bar:25}] {pos}/{len} {per_sec} ETA {eta} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_position(mcp.step_count());
+    let start_step = mcp.step_count();
+    let loop_t0 = Instant::now();
+    let mut last = std::collections::BTreeMap::new();
+    while mcp.step_count() < total {
+        let m = mcp.train_step()?;
+        last.extend(m.values);
+        let step = m.step;
+        bar.set_position(step);
+        if step % 100 == 0 || step == total {
+            let sps = (step - start_step) as f64 / loop_t0.elapsed().as_secs_f64().max(1e-9);
+            bar.set_message(format!(
+                "q {:.3} bc {:.4} e1 {:.3} e2 {:.3}",
+                last.get("q_model").copied().unwrap_or(f64::NAN),
+                last.get("bc").copied().unwrap_or(f64::NAN),
+                last.get("e1").copied().unwrap_or(f64::NAN),
+                last.get("e2").copied().unwrap_or(f64::NAN)
+            ));
+            let tm = TrainingMetrics { run_id: run_id.clone(), step, total_steps: total, phase: "mcp".into(), steps_per_s: sps, wall_s: t0.elapsed().as_secs_f64(), values: last.clone() };
+            writeln!(metrics_file, "{}", String::from_utf8_lossy(&mcp_proto::codec::encode_json(&tm)?)).context("writing metrics.jsonl")?;
+            if let Some(b) = bus.as_mut() {
+                b.publish_metrics(&tm)?;
+            }
+        }
+        if step % a.snapshot_every == 0 || step == total {
+            publish_snapshot(&mcp, &mut bus, step)?;
+        }
+        if step % a.checkpoint_every == 0 || step == total {
+            mcp.save_checkpoint(&ckpt)?;
+        }
+        if a.stop_after.is_some_and(|n| step - start_step >= n) {
+            bar.abandon();
+            println!("stopped after {} steps (--stop-after) at step {step}", step - start_step);
+            return Ok(());
+        }
+    }
+    bar.finish();
+    let sps = (total - start_step) as f64 / loop_t0.elapsed().as_secs_f64().max(1e-9);
+    println!("done: {total} steps, {sps:.1} steps/s, run dir {}", dir.display());
+    if let Some(b) = bus.as_mut() {
+        let tm = TrainingMetrics { run_id: run_id.clone(), step: total, total_steps: total, phase: "done".into(), steps_per_s: sps, wall_s: t0.elapsed().as_secs_f64(), values: last };
+        b.publish_metrics(&tm)?;
+    }
+    if let Some(b) = bus {
+        if a.linger > 0 {
+            println!("serving stored snapshots for {} s more (--linger)", a.linger);
+            std::thread::sleep(std::time::Duration::from_secs(a.linger));
+        }
+        b.close()?;
+    }
+    Ok(())
+}

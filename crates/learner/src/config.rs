@@ -1,0 +1,368 @@
+//! One serde struct per component, with the paper's defaults (Tables 5–7, SPEC §2). Loadable
+//! from TOML; any field can be overridden by a dotted `key=value` (`mcp.lambda1=3`).
+
+use crate::error::LearnerError;
+use crate::nets::Activation;
+use serde::{Deserialize, Serialize};
+
+/// Everything a learner run needs to be reproduced.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Seeds every random draw of the run (initialisation, batches, noise).
+    pub seed: u64,
+    /// Step 1: reward MLE.
+    pub reward: RewardConfig,
+    /// Step 2: dynamics MLE.
+    pub dynamics: DynamicsConfig,
+    /// Steps 3(a)–(b): the MCP loop.
+    pub mcp: McpConfig,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self { seed: 0, reward: RewardConfig::default(), dynamics: DynamicsConfig::default(), mcp: McpConfig::default() }
+    }
+}
+
+/// Step 1 — Bradley–Terry reward ensemble (paper Table 5).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    pub members: usize,
+    pub hidden: Vec<usize>,
+    pub activation: Activation,
+    pub lr: f64,
+    /// Preference pairs per batch.
+    pub batch: usize,
+    pub epochs: usize,
+    /// Fraction of the preferences held out to report accuracy.
+    pub holdout_frac: f64,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        Self { members: 3, hidden: vec![128; 3], activation: Activation::Relu, lr: 1e-3, batch: 512, epochs: 300, holdout_frac: 0.1 }
+    }
+}
+
+/// Step 2 — Gaussian dynamics ensemble of Δs (paper G.3).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DynamicsConfig {
+    pub members: usize,
+    pub elites: usize,
+    pub hidden: Vec<usize>,
+    pub activation: Activation,
+    pub lr: f64,
+    pub batch: usize,
+    /// Holdout = min(`holdout_max`, `holdout_frac` · N) transitions.
+    pub holdout_max: usize,
+    pub holdout_frac: f64,
+    /// Stop after this many epochs without a relative holdout improvement above `min_improvement`.
+    pub patience: usize,
+    pub min_improvement: f64,
+    /// Hard cap on epochs (the paper gives none; early stopping usually ends sooner).
+    pub max_epochs: usize,
+}
+
+impl Default for DynamicsConfig {
+    fn default() -> Self {
+        Self {
+            members: 7,
+            elites: 5,
+            hidden: vec![200; 4],
+            activation: Activation::Relu,
+            lr: 3e-4,
+            batch: 256,
+            holdout_max: 10_000,
+            holdout_frac: 0.1,
+            patience: 5,
+            min_improvement: 0.01,
+            max_epochs: 200,
+        }
+    }
+}
+
+/// Which segment pairs E1 compares r against r̂ on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum E1Pairs {
+    /// Random 25-step dataset segments (the authors' code).
+    Random,
+    /// The labelled preference pairs.
+    Labelled,
+}
+
+/// The divergence E2 between P and P̂.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum E2Kind {
+    /// Gaussian KL(P ‖ P̂) summed over state dims.
+    Kl,
+    /// |log P(s'|s,a) − log P̂(s'|s,a)| at the dataset s'.
+    AbsLoglik,
+}
+
+/// How the policy update gets its gradient.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyGrad {
+    /// Back-propagate the model return through reparameterised actions and states.
+    Reparam,
+    /// The authors' code: mean-dynamics rollouts, standardised returns-to-go as advantage.
+    Reinforce,
+}
+
+/// What scores a policy action in step 3(b).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Planner {
+    /// The l-step model rollout return Q̃.
+    Model,
+    /// A critic learned by TD on the dataset with the current reward r_t (ablation, Fig. 2a).
+    Value,
+}
+
+/// How β_KL evolves over the run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KlDecay {
+    Constant,
+    /// Linearly from `kl_coef` to 0 at the last step ("decremental" trust region, paper G.3).
+    Linear,
+}
+
+/// Which policy the run outputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputPolicy {
+    /// π_T (Algorithm 2 line 6).
+    Last,
+}
+
+/// Step 3 — the MCP loop: conservative model update (a) and policy update (b).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct McpConfig {
+    /// T, gradient steps of the policy.
+    pub steps: u64,
+    /// λ1 (reward deviation E1), λ2 (dynamics deviation E2), λb (behaviour cloning).
+    pub lambda1: f64,
+    pub lambda2: f64,
+    pub lambda_b: f64,
+    /// l, model rollout length.
+    pub rollout_len: usize,
+    /// h, sub-trajectory length of τ_sub.
+    pub sub_len: usize,
+    /// Start states B of the model update and transitions of the policy batch.
+    pub batch: usize,
+    /// Segment pairs per E1 batch, and their length.
+    pub e1_batch: usize,
+    pub segment_len: usize,
+    pub model_lr: f64,
+    pub policy_lr: f64,
+    /// Run (a) every this many steps (authors' code: 50; 1 is Algorithm 2 read literally).
+    pub model_update_period: u64,
+    pub e1_pairs: E1Pairs,
+    pub e2: E2Kind,
+    /// Keep the −R_sub term (false: the "no relative performance" ablation).
+    pub relative: bool,
+    pub policy_grad: PolicyGrad,
+    pub planner: Planner,
+    /// β_KL, π_old refresh period, and decay.
+    pub kl_coef: f64,
+    pub kl_refresh: u64,
+    pub kl_decay: KlDecay,
+    pub policy_hidden: Vec<usize>,
+    pub policy_activation: Activation,
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+    /// Critic for `planner = "value"`.
+    pub critic_hidden: Vec<usize>,
+    pub critic_lr: f64,
+    pub gamma: f64,
+    pub target_tau: f64,
+    /// Adam ε (PyTorch's 1e-8; burn's own default is 1e-5).
+    pub adam_eps: f64,
+    pub output: OutputPolicy,
+}
+
+impl Default for McpConfig {
+    fn default() -> Self {
+        Self {
+            steps: 100_000,
+            lambda1: 1.0,
+            lambda2: 0.01,
+            lambda_b: 1.0,
+            rollout_len: 3,
+            sub_len: 5,
+            batch: 256,
+            e1_batch: 256,
+            segment_len: 25,
+            model_lr: 3e-4,
+            policy_lr: 1e-4,
+            model_update_period: 50,
+            e1_pairs: E1Pairs::Random,
+            e2: E2Kind::Kl,
+            relative: true,
+            policy_grad: PolicyGrad::Reparam,
+            planner: Planner::Model,
+            kl_coef: 1.0,
+            kl_refresh: 2,
+            kl_decay: KlDecay::Linear,
+            policy_hidden: vec![256; 3],
+            policy_activation: Activation::Relu,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+            critic_hidden: vec![256; 2],
+            critic_lr: 3e-4,
+            gamma: 0.99,
+            target_tau: 0.005,
+            adam_eps: 1e-8,
+            output: OutputPolicy::Last,
+        }
+    }
+}
+
+/// Paper Table 7: (λ1, λ2, λb) per Meta-World task.
+pub const TASK_LAMBDAS: [(&str, f64, f64, f64); 8] = [
+    ("button-press-topdown", 10.0, 1e-5, 3.0),
+    ("box-close", 0.1, 3e-3, 3.0),
+    ("sweep", 10.0, 1e-3, 3.0),
+    ("button-press-topdown-wall", 10.0, 0.1, 1.0),
+    ("dial-turn", 10.0, 1e-2, 3.0),
+    ("sweep-into", 0.3, 0.1, 3.0),
+    ("drawer-open", 1.0, 3e-2, 1.0),
+    ("lever-pull", 1.0, 1e-2, 1e-2),
+];
+
+impl LearnerConfig {
+    /// Paper defaults with Table 7's λ for `task` (`-v2`/`-v3` suffixes ignored); `None` when the
+    /// task has no row (Table 6's λ then apply).
+    pub fn for_task(task: &str) -> (Self, bool) {
+        let base = task.trim_end_matches("-v2").trim_end_matches("-v3");
+        let mut cfg = Self::default();
+        let row = TASK_LAMBDAS.iter().find(|(t, ..)| *t == base);
+        if let Some(&(_, l1, l2, lb)) = row {
+            cfg.mcp.lambda1 = l1;
+            cfg.mcp.lambda2 = l2;
+            cfg.mcp.lambda_b = lb;
+        }
+        (cfg, row.is_some())
+    }
+
+    /// Apply a TOML document (fields it names replace the current values) and then dotted
+    /// `key=value` overrides, then validate.
+    pub fn apply(self, toml_text: Option<&str>, overrides: &[String]) -> Result<Self, LearnerError> {
+        let mut tree = toml::Value::try_from(&self).map_err(|e| LearnerError::Config(e.to_string()))?;
+        if let Some(text) = toml_text {
+            let doc: toml::Value = toml::from_str(text).map_err(|e| LearnerError::Config(e.to_string()))?;
+            merge(&mut tree, doc);
+        }
+        for o in overrides {
+            let (key, value) = o
+                .split_once('=')
+                .ok_or_else(|| LearnerError::Config(format!("override `{o}` is not key=value")))?;
+            set_path(&mut tree, key.trim(), parse_value(value.trim()))?;
+        }
+        let cfg: Self = tree.try_into().map_err(|e: toml::de::Error| LearnerError::Config(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_else(|e| format!("# config not serialisable: {e}"))
+    }
+
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        let bad = |m: String| Err(LearnerError::Config(m));
+        let r = &self.reward;
+        let d = &self.dynamics;
+        let m = &self.mcp;
+        if r.members == 0 || r.batch == 0 || r.hidden.is_empty() {
+            return bad("reward: members, batch and hidden must be non-empty".into());
+        }
+        if !(0.0..0.9).contains(&r.holdout_frac) {
+            return bad(format!("reward.holdout_frac = {} must be in [0, 0.9)", r.holdout_frac));
+        }
+        if d.elites == 0 || d.elites > d.members {
+            return bad(format!("dynamics.elites = {} must be in 1..={}", d.elites, d.members));
+        }
+        if d.hidden.is_empty() || d.batch == 0 || d.max_epochs == 0 {
+            return bad("dynamics: hidden, batch and max_epochs must be non-zero".into());
+        }
+        if m.rollout_len == 0 || m.sub_len == 0 || m.batch == 0 || m.e1_batch == 0 || m.segment_len == 0 {
+            return bad("mcp: rollout_len, sub_len, batch, e1_batch, segment_len must be ≥ 1".into());
+        }
+        if m.model_update_period == 0 || m.kl_refresh == 0 {
+            return bad("mcp: model_update_period and kl_refresh must be ≥ 1".into());
+        }
+        for (name, v) in [("lambda1", m.lambda1), ("lambda2", m.lambda2), ("lambda_b", m.lambda_b), ("kl_coef", m.kl_coef)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!("mcp.{name} = {v} must be finite and ≥ 0"));
+            }
+        }
+        for (name, v) in [("reward.lr", r.lr), ("dynamics.lr", d.lr), ("mcp.model_lr", m.model_lr), ("mcp.policy_lr", m.policy_lr), ("mcp.critic_lr", m.critic_lr)] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("{name} = {v} must be finite and > 0"));
+            }
+        }
+        if m.log_std_min >= m.log_std_max {
+            return bad("mcp.log_std_min must be below log_std_max".into());
+        }
+        if m.policy_grad == PolicyGrad::Reinforce && m.planner == Planner::Value {
+            return bad("mcp.policy_grad = \"reinforce\" needs planner = \"model\"".into());
+        }
+        Ok(())
+    }
+}
+
+fn merge(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(slot) if slot.is_table() && v.is_table() => merge(slot, v),
+                    _ => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (b, o) => *b = o,
+    }
+}
+
+fn parse_value(text: &str) -> toml::Value {
+    // A TOML literal when it parses as one (numbers, booleans, arrays), else a bare string.
+    toml::from_str::<toml::Table>(&format!("v = {text}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(text.to_string()))
+}
+
+fn set_path(tree: &mut toml::Value, key: &str, value: toml::Value) -> Result<(), LearnerError> {
+    let mut node = tree;
+    let parts: Vec<&str> = key.split('.').collect();
+    for (i, part) in parts.iter().enumerate() {
+        let table = node
+            .as_table_mut()
+            .ok_or_else(|| LearnerError::Config(format!("override `{key}`: `{}` is not a section", parts[..i].join("."))))?;
+        if !table.contains_key(*part) {
+            let known: Vec<&String> = table.keys().collect();
+            return Err(LearnerError::Config(format!("override `{key}`: unknown field `{part}` (known: {known:?})")));
+        }
+        if i + 1 == parts.len() {
+            let slot = table.get_mut(*part).ok_or_else(|| LearnerError::Config(key.to_string()))?;
+            // `lambda1=1` parses as an integer; keep floats floats.
+            *slot = match (&*slot, value) {
+                (toml::Value::Float(_), toml::Value::Integer(n)) => toml::Value::Float(n as f64),
+                (_, v) => v,
+            };
+            return Ok(());
+        }
+        node = table.get_mut(*part).ok_or_else(|| LearnerError::Config(key.to_string()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,125 @@
+//! Algorithm 2, step 4(a) — **Conservative model update** (every `model_update_period` steps):
+//!
+//! min_{r,P}  E_{d^{π_t}, P}[r(τ_eval) | s_sub] − r(τ_sub) + λ1·E1(r; D) + λ2·E2(P; D)
+//!
+//! (ii) τ_sub: h dataset steps from B start states s_sub; (iii) τ_eval: π_t rolled out from
+//! s_sub for l steps under P; (iv) one Adam step on the trainable copies r and P.
+
+use crate::config::{E1Pairs, E2Kind};
+use crate::data::{TrainData, normals, sample_from};
+use crate::error::{Result, finite};
+use crate::mcp::Mcp;
+use crate::nets::{scalar, tensor2};
+use crate::rollout::{EliteAssignment, model_step, reward_of, step_noise};
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::Tensor;
+use std::collections::BTreeMap;
+
+const LN_2PI: f64 = 1.837_877_066_409_345_5;
+
+impl Mcp {
+    /// One conservative step on (r, P); returns the terms as they were before the step.
+    pub fn conservative_model_update(&mut self) -> Result<BTreeMap<String, f64>> {
+        let (loss, out) = self.conservative_terms()?;
+        let grads = GradientsParams::from_grads(loss.backward(), &self.models);
+        let models = std::mem::replace(&mut self.models, self.frozen.clone());
+        self.models = self.model_optim.step(self.cfg.mcp.model_lr, models, grads);
+        Ok(out)
+    }
+
+    /// The model's value of π_t relative to the data, `mean R_eval − mean R_sub`, on the batch
+    /// that random stream `seed` draws (the run's own stream is left untouched). Diagnostics
+    /// and tests: a conservative step must lower it.
+    pub fn conservative_gap(&mut self, seed: u64) -> Result<f64> {
+        let saved = std::mem::replace(&mut self.rng, crate::mcp::stream(seed, 7));
+        let terms = self.conservative_terms();
+        self.rng = saved;
+        let (_, out) = terms?;
+        Ok(out["r_eval"] - out["r_sub"])
+    }
+
+    /// The loss of step 4(a)(iv) and its terms, on a fresh batch.
+    fn conservative_terms(&mut self) -> Result<(Tensor<1>, BTreeMap<String, f64>)> {
+        let m = self.cfg.mcp.clone();
+        let (b, h, l) = (m.batch, m.sub_len, m.rollout_len);
+        let (d, a) = (self.data.obs_dim, self.data.act_dim);
+        let dev = self.device.clone();
+        let r = &self.models.reward;
+        let p = &self.models.dynamics;
+
+        // (ii) τ_sub and R_sub = Σ_{j<h} r(s_j, a_j) along the dataset.
+        let starts = sample_from(&self.sub_starts, b, &mut self.rng);
+        let window = TrainData::expand_windows(&starts, h);
+        let sa_sub = tensor2(self.data.gather_sa(&window), b * h, d + a, &dev);
+        let r_sub = r.mean_reward(sa_sub).reshape([b, h]).sum_dim(1).reshape([b]);
+
+        // (iii) τ_eval: π_t (no parameter gradient) rolled out for l steps under P.
+        let pi = self.policy.clone().no_grad();
+        let mut s = tensor2(self.data.gather_obs(&starts), b, d, &dev);
+        let mut r_eval = Tensor::<1>::zeros([b], &dev);
+        for k in 0..l {
+            let act = pi.sample(s.clone(), tensor2(normals(b * a, &mut self.rng), b, a, &dev)).action;
+            r_eval = r_eval + reward_of(r, s.clone(), act.clone());
+            if k + 1 < l {
+                let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &dev);
+                let noise = step_noise(&assign, d, &mut self.rng, &dev);
+                s = model_step(p, &self.scale, s, act, &assign, Some(noise));
+            }
+        }
+
+        // E1 = mean_n |(R_r(σ1) − R_r(σ0)) − (R_r̂(σ1) − R_r̂(σ0))|.
+        let (seg0, seg1) = match m.e1_pairs {
+            E1Pairs::Random => (sample_from(&self.seg_starts, m.e1_batch, &mut self.rng), sample_from(&self.seg_starts, m.e1_batch, &mut self.rng)),
+            E1Pairs::Labelled => {
+                let all: Vec<usize> = (0..self.data.pref_labels.len()).collect();
+                let pick = sample_from(&all, m.e1_batch, &mut self.rng);
+                (pick.iter().map(|&k| self.data.pref_idx0[k]).collect(), pick.iter().map(|&k| self.data.pref_idx1[k]).collect())
+            }
+        };
+        let len = m.segment_len;
+        let n = seg0.len();
+        let rows: Vec<usize> = TrainData::expand_windows(&seg0, len).into_iter().chain(TrainData::expand_windows(&seg1, len)).collect();
+        let seg_r = r.mean_reward(tensor2(self.data.gather_sa(&rows), 2 * n * len, d + a, &dev)).reshape([2, n, len]).sum_dim(2).reshape([2, n]);
+        let diff = seg_r.clone().slice([1..2, 0..n]).reshape([n]) - seg_r.slice([0..1, 0..n]).reshape([n]);
+        let seg_hat = |st: &[usize]| -> Vec<f32> { st.iter().map(|&i| self.reward_hat_table[i..i + len].iter().sum::<f32>()).collect() };
+        let hat_diff: Vec<f32> = seg_hat(&seg1).iter().zip(seg_hat(&seg0)).map(|(x, y)| x - y).collect();
+        let e1 = (diff - Tensor::<1>::from_floats(hat_diff.as_slice(), &dev)).abs().mean();
+
+        // E2 = mean over dataset (s, a) of the divergence between P(·|s,a) and P̂(·|s,a).
+        let all: Vec<usize> = (0..self.data.n).collect();
+        let idx = sample_from(&all, b, &mut self.rng);
+        let sa = tensor2(self.data.gather_sa(&idx), b, d + a, &dev);
+        let (mu, lv) = p.forward(sa.clone().unsqueeze_dim(0));
+        let (mu_hat, lv_hat) = self.hat.dynamics_hat.forward(sa.inner().unsqueeze_dim(0));
+        let (mu_hat, lv_hat) = (Tensor::from_inner(mu_hat), Tensor::from_inner(lv_hat));
+        let e2 = match m.e2 {
+            E2Kind::Kl => {
+                // KL(N(μ, e^lv) ‖ N(μ̂, e^lv̂)) per dim, summed over dims.
+                let kl = (lv_hat.clone() - lv.clone() + (lv.exp() + (mu - mu_hat).powi_scalar(2)) / lv_hat.exp()).sub_scalar(1.0).mul_scalar(0.5);
+                kl.sum_dim(2).mean()
+            }
+            E2Kind::AbsLoglik => {
+                let y = Tensor::<3>::from_data(burn::tensor::TensorData::new(self.data.gather_delta_target(&idx), [1, b, d]), &dev);
+                let ll = |mu: Tensor<3>, lv: Tensor<3>| ((y.clone() - mu).powi_scalar(2) / lv.clone().exp() + lv).add_scalar(LN_2PI).mul_scalar(-0.5).sum_dim(2);
+                (ll(mu, lv) - ll(mu_hat, lv_hat)).abs().mean()
+            }
+        };
+
+        // (iv) loss = mean R_eval − mean R_sub + λ1·E1 + λ2·E2, one Adam step on (r, P).
+        let r_eval_mean = r_eval.mean();
+        let r_sub_mean = r_sub.mean();
+        let mut loss = r_eval_mean.clone() + e1.clone().mul_scalar(m.lambda1) + e2.clone().mul_scalar(m.lambda2);
+        if m.relative {
+            loss = loss - r_sub_mean.clone();
+        }
+        let step = self.step;
+        let mut out = BTreeMap::new();
+        out.insert("model_loss".into(), finite(step, "model_loss", scalar(loss.clone()))?);
+        out.insert("r_eval".into(), finite(step, "r_eval", scalar(r_eval_mean))?);
+        out.insert("r_sub".into(), finite(step, "r_sub", scalar(r_sub_mean))?);
+        out.insert("e1".into(), finite(step, "e1", scalar(e1))?);
+        out.insert("e2".into(), finite(step, "e2", scalar(e2))?);
+        Ok((loss, out))
+    }
+}

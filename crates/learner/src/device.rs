@@ -1,0 +1,24 @@
+//! The compute backend, chosen at build time by cargo feature (`flex` by default).
+
+use burn::tensor::Device;
+
+#[cfg(not(any(feature = "flex", feature = "ndarray")))]
+compile_error!("mcp-learner needs a burn backend: enable the `flex` (default) or `ndarray` feature");
+
+/// Name of the enabled backend, for reports.
+pub fn backend_name() -> &'static str {
+    if cfg!(feature = "flex") { "flex" } else { "ndarray" }
+}
+
+/// The inference device (no autodiff).
+pub fn inference_device() -> Device {
+    #[cfg(feature = "flex")]
+    return Device::flex();
+    #[cfg(all(not(feature = "flex"), feature = "ndarray"))]
+    return Device::ndarray();
+}
+
+/// The training device (autodiff over the inference backend).
+pub fn training_device() -> Device {
+    inference_device().autodiff()
+}

@@ -1,0 +1,128 @@
+//! Algorithm 2, line 3 — **Learn transition kernel**: P̂ = argmax Σ log P(s'|s,a).
+//!
+//! A Gaussian ensemble over the standardised state change Δs, trained by NLL with learnable
+//! log-variance bounds; min(10 000, 10 %) transitions held out; early stopping after `patience`
+//! epochs without a > 1 % holdout improvement; the members with lowest holdout MSE are elites.
+
+use crate::config::DynamicsConfig;
+use crate::data::{TrainData, permutation};
+use crate::error::{Result, finite};
+use crate::nets::{DynamicsEnsemble, scalar, to_vec};
+use crate::progress::Progress;
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DynamicsReport {
+    pub train_transitions: usize,
+    pub holdout_transitions: usize,
+    pub epochs: usize,
+    /// Holdout MSE (standardised Δs units) of every member, and the chosen elites.
+    pub holdout_mse: Vec<f64>,
+    pub elites: Vec<usize>,
+    /// Mean holdout MSE of the elites.
+    pub elite_mse: f64,
+    pub seconds: f64,
+}
+
+/// Train the ensemble and return **the elites only**, as a smaller ensemble.
+pub fn dynamics_mle(
+    cfg: &DynamicsConfig,
+    data: &TrainData,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<(DynamicsEnsemble, DynamicsReport)> {
+    let t0 = Instant::now();
+    let order = permutation(data.n, rng);
+    let n_hold = ((data.n as f64 * cfg.holdout_frac) as usize).min(cfg.holdout_max).min(data.n / 2);
+    let (hold, train) = order.split_at(n_hold);
+    let e = cfg.members;
+    let mut model = DynamicsEnsemble::new(e, data.obs_dim, data.act_dim, &cfg.hidden, cfg.activation, rng, device);
+    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+    let batches = train.len() / cfg.batch.min(train.len()).max(1);
+    let batch = cfg.batch.min(train.len());
+    let mut best = vec![f64::INFINITY; e];
+    let mut stale = 0usize;
+    let mut epochs = 0usize;
+    let mut mse = vec![f64::NAN; e];
+    let mut step = 0u64;
+    let total = (cfg.max_epochs * batches) as u64;
+    while epochs < cfg.max_epochs {
+        let perms: Vec<Vec<usize>> = (0..e).map(|_| permutation(train.len(), rng)).collect();
+        let mut last = f64::NAN;
+        for b in 0..batches {
+            let idx: Vec<usize> = perms.iter().flat_map(|p| p[b * batch..(b + 1) * batch].iter().map(|&k| train[k])).collect();
+            let x = Tensor::<3>::from_data(TensorData::new(data.gather_sa(&idx), [e, batch, data.sa_dim()]), device);
+            let y = Tensor::<3>::from_data(TensorData::new(data.gather_delta_target(&idx), [e, batch, data.obs_dim]), device);
+            let (mean, logvar) = model.forward(x);
+            let nll = ((mean - y).powi_scalar(2) * logvar.clone().neg().exp() + logvar).mean();
+            let loss = nll + model.bound_penalty();
+            last = finite(step, "dynamics_nll", scalar(loss.clone()))?;
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            model = optim.step(cfg.lr, model, grads);
+            step += 1;
+            if b % 64 == 0 {
+                progress.update("dynamics", step, total, &format!("epoch {} nll {last:.3}", epochs + 1));
+            }
+        }
+        epochs += 1;
+        mse = holdout_mse(&model.valid(), data, hold);
+        let mut improved = false;
+        for (m, &v) in mse.iter().enumerate() {
+            if (best[m] - v) / best[m].abs().max(1e-12) > cfg.min_improvement || best[m].is_infinite() {
+                best[m] = v;
+                improved = true;
+            }
+        }
+        stale = if improved { 0 } else { stale + 1 };
+        tracing::debug!(epoch = epochs, nll = last, ?mse, "dynamics epoch");
+        progress.update("dynamics", step, total, &format!("epoch {epochs} nll {last:.3} holdout mse {:.4}", mean_of(&mse)));
+        if stale >= cfg.patience {
+            break;
+        }
+    }
+    progress.finish("dynamics");
+    let mut ranked: Vec<usize> = (0..e).collect();
+    ranked.sort_by(|&a, &b| mse[a].total_cmp(&mse[b]));
+    let mut elites = ranked[..cfg.elites].to_vec();
+    elites.sort_unstable();
+    let elite_mse = mean_of(&elites.iter().map(|&m| mse[m]).collect::<Vec<_>>());
+    let report = DynamicsReport {
+        train_transitions: train.len(),
+        holdout_transitions: hold.len(),
+        epochs,
+        holdout_mse: mse,
+        elites: elites.clone(),
+        elite_mse,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    tracing::info!(?report, "dynamics MLE done");
+    Ok((model.select_members(&elites), report))
+}
+
+fn mean_of(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+/// Per-member MSE of the predicted mean on `idx` (standardised Δs).
+pub fn holdout_mse(model: &DynamicsEnsemble, data: &TrainData, idx: &[usize]) -> Vec<f64> {
+    let device = model.max_logvar.val().device();
+    let e = model.max_logvar.val().dims()[0];
+    let mut sums = vec![0f64; e];
+    for c in idx.chunks(4096) {
+        let x = Tensor::<2>::from_data(TensorData::new(data.gather_sa(c), [c.len(), data.sa_dim()]), &device);
+        let y = Tensor::<2>::from_data(TensorData::new(data.gather_delta_target(c), [c.len(), data.obs_dim]), &device);
+        let (mean, _) = model.forward(x.unsqueeze_dim(0));
+        let se = to_vec((mean - y.unsqueeze_dim(0)).powi_scalar(2).sum_dim(2).sum_dim(1));
+        for (m, v) in se.iter().enumerate() {
+            sums[m] += f64::from(*v);
+        }
+    }
+    let denom = (idx.len() * data.obs_dim).max(1) as f64;
+    sums.iter().map(|s| s / denom).collect()
+}

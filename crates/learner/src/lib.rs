@@ -1,0 +1,30 @@
+//! **mcp-learner** — MCP (Model-based Conservative Planning, paper Algorithm 2) on burn.
+//!
+//! One module per step of Algorithm 2:
+//! - [`reward_mle`] — line 2, learn r̂ from preferences (Bradley–Terry ensemble);
+//! - [`dynamics_mle`] — line 3, learn P̂ (Gaussian ensemble of Δs, elites);
+//! - [`conservative_update`] — step 4(a), conservative model update of r, P;
+//! - [`policy_update`] — step 4(b), policy update with BC weight λb and a KL trust region.
+//!
+//! [`mcp::Mcp`] holds a run's state and steps it; [`checkpoint`] saves and resumes it;
+//! [`snapshot`] turns the policy into a wire snapshot and back. Algorithm code does no
+//! networking and no file I/O beyond checkpoints.
+
+pub mod checkpoint;
+pub mod config;
+pub mod conservative_update;
+pub mod data;
+pub mod device;
+pub mod dynamics_mle;
+pub mod error;
+pub mod mcp;
+pub mod nets;
+pub mod policy_update;
+pub mod progress;
+pub mod reward_mle;
+pub mod rollout;
+pub mod snapshot;
+
+pub use config::LearnerConfig;
+pub use error::{LearnerError, Result};
+pub use mcp::{Mcp, Pretrained, StepMetrics, pretrain};

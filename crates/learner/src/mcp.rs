@@ -1,0 +1,215 @@
+//! Algorithm 2 — the MCP trainer: holds r̂, P̂ (steps 1–2), the trainable copies r, P, the
+//! policy π_t with its trust-region anchor π_old, their optimisers and the random stream, and
+//! runs step 3 one gradient step at a time. Checkpoints capture all of it.
+
+use crate::config::{LearnerConfig, Planner};
+use crate::data::TrainData;
+use crate::dynamics_mle::{DynamicsReport, dynamics_mle};
+use crate::error::{LearnerError, Result};
+use crate::nets::{DynamicsEnsemble, EnsMlp, Policy, RewardEnsemble};
+use crate::progress::Progress;
+use crate::reward_mle::{RewardReport, reward_mle, reward_table};
+use crate::rollout::{DeltaScale, Models};
+use burn::module::Module;
+use burn::optim::{AdamConfig, ModuleOptimizer};
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Device};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Random streams of one seed: each phase draws from its own, so caching the pretrained
+/// models or resuming the loop cannot shift another phase's draws.
+pub(crate) fn stream(seed: u64, stream: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(stream);
+    rng
+}
+
+/// The products of steps 1 and 2, frozen (inference device).
+#[derive(Debug, Clone)]
+pub struct Pretrained {
+    pub reward_hat: RewardEnsemble,
+    pub dynamics_hat: DynamicsEnsemble,
+    pub reward_report: RewardReport,
+    pub dynamics_report: DynamicsReport,
+}
+
+/// Steps 1–2: r̂ and P̂ (elites only). `device` is the autodiff training device.
+pub fn pretrain(cfg: &LearnerConfig, data: &TrainData, device: &Device, progress: &mut dyn Progress) -> Result<Pretrained> {
+    let (reward, reward_report) = reward_mle(&cfg.reward, data, &mut stream(cfg.seed, 1), device, progress)?;
+    let (dynamics, dynamics_report) = dynamics_mle(&cfg.dynamics, data, &mut stream(cfg.seed, 2), device, progress)?;
+    Ok(Pretrained { reward_hat: reward.valid(), dynamics_hat: dynamics.valid(), reward_report, dynamics_report })
+}
+
+/// Learned critic for `planner = "value"`.
+pub(crate) struct Critic {
+    pub q: EnsMlp,
+    pub target: EnsMlp,
+    pub optim: ModuleOptimizer,
+}
+
+impl std::fmt::Debug for Critic {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Critic").field("q", &self.q).finish_non_exhaustive()
+    }
+}
+
+/// Scalars of one MCP step.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StepMetrics {
+    pub step: u64,
+    pub values: BTreeMap<String, f64>,
+}
+
+/// The state of an MCP run between gradient steps.
+pub struct Mcp {
+    pub cfg: LearnerConfig,
+    pub(crate) data: TrainData,
+    pub(crate) device: Device,
+    pub(crate) rng: ChaCha8Rng,
+    pub(crate) step: u64,
+    pub(crate) hat: Pretrained,
+    /// r̂(s_i, a_i) of every dataset transition.
+    pub(crate) reward_hat_table: Vec<f32>,
+    /// Trainable r, P (Algorithm 2 (a)(i): initialised once from r̂, P̂).
+    pub(crate) models: Models,
+    /// The same weights without parameter gradients, for step (b).
+    pub(crate) frozen: Models,
+    pub(crate) model_optim: ModuleOptimizer,
+    pub(crate) policy: Policy,
+    /// π_old of the KL trust region (inference device).
+    pub(crate) policy_old: Policy,
+    pub(crate) policy_optim: ModuleOptimizer,
+    pub(crate) critic: Option<Critic>,
+    pub(crate) scale: DeltaScale,
+    pub(crate) sub_starts: Vec<usize>,
+    pub(crate) seg_starts: Vec<usize>,
+}
+
+impl std::fmt::Debug for Mcp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Mcp").field("step", &self.step).field("cfg", &self.cfg).finish_non_exhaustive()
+    }
+}
+
+fn adam(eps: f64) -> ModuleOptimizer {
+    AdamConfig::new().with_epsilon(eps as f32).init()
+}
+
+impl Mcp {
+    /// Start step 3 from the pretrained models. Algorithm 2 line 1 asks for a uniform initial
+    /// policy; a freshly initialised tanh-Gaussian with near-zero mean is close to that.
+    pub fn new(cfg: LearnerConfig, data: TrainData, hat: Pretrained, device: Device) -> Result<Self> {
+        cfg.validate()?;
+        let m = &cfg.mcp;
+        let mut init_rng = stream(cfg.seed, 3);
+        let models = Models {
+            reward: RewardEnsemble { net: hat.reward_hat.net.clone() }.fork(&device),
+            dynamics: hat.dynamics_hat.clone().fork(&device),
+        }
+        .train();
+        let policy = Policy::new(data.obs_dim, data.act_dim, &m.policy_hidden, m.policy_activation, (m.log_std_min, m.log_std_max), &mut init_rng, &device);
+        let critic = (m.planner == Planner::Value).then(|| {
+            let q = EnsMlp::new(1, data.sa_dim(), &m.critic_hidden, 1, m.policy_activation, &mut init_rng, &device);
+            Critic { target: q.valid(), q, optim: adam(m.adam_eps) }
+        });
+        let sub_starts = data.window_starts(m.sub_len);
+        let seg_starts = data.window_starts(m.segment_len);
+        if sub_starts.is_empty() || seg_starts.is_empty() {
+            return Err(LearnerError::Data(format!("no episode is as long as h = {} and the segment length {}", m.sub_len, m.segment_len)));
+        }
+        let reward_hat_table = reward_table(&hat.reward_hat, &data);
+        Ok(Self {
+            scale: DeltaScale::new(&data, &device),
+            frozen: models.clone().no_grad(),
+            models,
+            model_optim: adam(m.adam_eps),
+            policy_old: policy.valid(),
+            policy,
+            policy_optim: adam(m.adam_eps),
+            critic,
+            rng: stream(cfg.seed, 0),
+            step: 0,
+            hat,
+            reward_hat_table,
+            sub_starts,
+            seg_starts,
+            data,
+            device,
+            cfg,
+        })
+    }
+
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    pub fn total_steps(&self) -> u64 {
+        self.cfg.mcp.steps
+    }
+
+    pub fn data(&self) -> &TrainData {
+        &self.data
+    }
+
+    pub fn policy(&self) -> &Policy {
+        &self.policy
+    }
+
+    pub fn pretrained(&self) -> &Pretrained {
+        &self.hat
+    }
+
+    /// One iteration t of Algorithm 2 step 4: (a) every `model_update_period` steps, then (b).
+    pub fn train_step(&mut self) -> Result<StepMetrics> {
+        let mut values = BTreeMap::new();
+        if self.step % self.cfg.mcp.model_update_period == 0 {
+            values.extend(self.conservative_model_update()?);
+            self.frozen = self.models.clone().no_grad();
+        }
+        if self.critic.is_some() {
+            values.extend(self.critic_update()?);
+        }
+        values.extend(self.policy_update()?);
+        self.step += 1;
+        Ok(StepMetrics { step: self.step, values })
+    }
+
+    /// β_KL at the current step.
+    pub(crate) fn kl_coef(&self) -> f64 {
+        let m = &self.cfg.mcp;
+        match m.kl_decay {
+            crate::config::KlDecay::Constant => m.kl_coef,
+            crate::config::KlDecay::Linear => m.kl_coef * (1.0 - self.step as f64 / m.steps.max(1) as f64).max(0.0),
+        }
+    }
+}
+
+/// A module's weights as burnpack bytes.
+pub fn module_bytes<M: Module>(m: &M) -> Result<Vec<u8>> {
+    m.clone().into_record().into_bytes().map(|b| b.to_vec()).map_err(|e| LearnerError::Snapshot(e.to_string()))
+}
+
+/// Load burnpack bytes into a module of the same structure.
+pub fn load_module<M: Module>(template: M, bytes: &[u8], what: &str) -> Result<M> {
+    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
+        .map_err(|e| LearnerError::Snapshot(format!("{what}: {e}")))?;
+    template.try_load_record(record).map_err(|e| LearnerError::Snapshot(format!("{what}: {e}")))
+}
+
+/// Write `bytes` to `path` atomically (temporary file + rename), so a crash mid-write leaves
+/// the previous file intact.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let io = |source| LearnerError::Io { path: path.display().to_string(), source };
+    let tmp = path.with_extension("tmp");
+    {
+        use std::io::Write;
+        let mut f = std::fs::File::create(&tmp).map_err(io)?;
+        f.write_all(bytes).map_err(io)?;
+        f.sync_all().map_err(io)?;
+    }
+    std::fs::rename(&tmp, path).map_err(io)
+}

@@ -1,0 +1,287 @@
+//! Network building blocks: ensembles with batched `[E, in, out]` weights (one matmul runs every
+//! member), the tanh-Gaussian policy, the reward ensemble and the Gaussian dynamics ensemble.
+//!
+//! Weights are initialised from our own ChaCha stream (PyTorch's `Linear` rule,
+//! U(−1/√in, 1/√in)), so a seed fixes a run whatever burn's global RNG does.
+
+use burn::module::{Module, Param, ParamId};
+use burn::tensor::{Device, Int, Tensor, TensorData, activation};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+pub use mcp_proto::msg::Activation;
+
+/// Applying an [`Activation`] to a tensor.
+pub trait Activate {
+    fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D>;
+}
+
+impl Activate for Activation {
+    fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
+        match self {
+            Activation::Relu => activation::relu(x),
+            Activation::LeakyRelu => activation::leaky_relu(x, 0.01),
+            Activation::Tanh => activation::tanh(x),
+        }
+    }
+}
+
+/// `E` independent affine maps: `x [E, B, in] · w [E, in, out] + b [E, 1, out]`.
+#[derive(Module, Debug)]
+pub struct EnsLinear {
+    pub weight: Param<Tensor<3>>,
+    pub bias: Param<Tensor<3>>,
+}
+
+impl EnsLinear {
+    pub fn new(members: usize, d_in: usize, d_out: usize, rng: &mut ChaCha8Rng, device: &Device) -> Self {
+        let bound = 1.0 / (d_in as f32).sqrt();
+        let mut uniform = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
+        let w = uniform(members * d_in * d_out);
+        let b = uniform(members * d_out);
+        Self {
+            weight: param(Tensor::from_data(TensorData::new(w, [members, d_in, d_out]), device), rng),
+            bias: param(Tensor::from_data(TensorData::new(b, [members, 1, d_out]), device), rng),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        x.matmul(self.weight.val()) + self.bias.val()
+    }
+
+    /// The members listed in `keep`, as a smaller ensemble.
+    pub fn select_members(&self, keep: &Tensor<1, Int>) -> Self {
+        Self {
+            weight: Param::from_tensor(self.weight.val().select(0, keep.clone()).detach()),
+            bias: Param::from_tensor(self.bias.val().select(0, keep.clone()).detach()),
+        }
+    }
+}
+
+/// A trainable parameter whose id also comes from the run's stream, so that the same seed
+/// gives byte-identical records (burn draws ids at random otherwise).
+pub fn param<const D: usize>(t: Tensor<D>, rng: &mut ChaCha8Rng) -> Param<Tensor<D>> {
+    let id = ParamId::from(rng.random::<u64>());
+    let t = if t.device().is_autodiff() { t.require_grad() } else { t };
+    let mut p = Param::initialized(id, t);
+    p = p.set_require_grad(true);
+    p
+}
+
+/// An ensemble of MLPs with identical shapes: hidden layers with `activation`, linear output.
+#[derive(Module, Debug)]
+pub struct EnsMlp {
+    pub layers: Vec<EnsLinear>,
+    #[module(skip)]
+    pub activation: Activation,
+}
+
+impl EnsMlp {
+    pub fn new(
+        members: usize,
+        d_in: usize,
+        hidden: &[usize],
+        d_out: usize,
+        activation: Activation,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Self {
+        let mut dims = vec![d_in];
+        dims.extend_from_slice(hidden);
+        dims.push(d_out);
+        let layers = dims.windows(2).map(|w| EnsLinear::new(members, w[0], w[1], rng, device)).collect();
+        Self { layers, activation }
+    }
+
+    pub fn members(&self) -> usize {
+        self.layers[0].weight.val().dims()[0]
+    }
+
+    /// `x [E, B, in]` (or `[1, B, in]`, broadcast to every member) → `[E, B, out]`.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let last = self.layers.len() - 1;
+        let mut h = x;
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(h);
+            if i < last {
+                h = self.activation.apply(h);
+            }
+        }
+        h
+    }
+
+    pub fn select_members(&self, keep: &[usize]) -> Self {
+        let device = self.layers[0].weight.val().device();
+        let idx = int_tensor(keep, &device);
+        Self {
+            layers: self.layers.iter().map(|l| l.select_members(&idx)).collect(),
+            activation: self.activation,
+        }
+    }
+}
+
+/// Per-step reward ensemble `r_k(s, a)`, tanh output; `r̂ = mean over members`.
+#[derive(Module, Debug)]
+pub struct RewardEnsemble {
+    pub net: EnsMlp,
+}
+
+impl RewardEnsemble {
+    /// Per-member rewards for rows `sa [E or 1, B, obs+act]` → `[E, B]`.
+    pub fn members_forward(&self, sa: Tensor<3>) -> Tensor<2> {
+        activation::tanh(self.net.forward(sa)).squeeze_dim(2)
+    }
+
+    /// Ensemble-mean reward of rows `sa [B, obs+act]` → `[B]`.
+    pub fn mean_reward(&self, sa: Tensor<2>) -> Tensor<1> {
+        self.members_forward(sa.unsqueeze_dim(0)).mean_dim(0).squeeze_dim(0)
+    }
+}
+
+/// Gaussian ensemble over the normalised state change: mean and log-variance with learnable
+/// soft bounds (as in PETS/MBPO).
+#[derive(Module, Debug)]
+pub struct DynamicsEnsemble {
+    pub net: EnsMlp,
+    /// `[E, 1, D]` upper and lower soft bounds of the log-variance.
+    pub max_logvar: Param<Tensor<3>>,
+    pub min_logvar: Param<Tensor<3>>,
+}
+
+impl DynamicsEnsemble {
+    pub fn new(members: usize, obs_dim: usize, act_dim: usize, hidden: &[usize], activation: Activation, rng: &mut ChaCha8Rng, device: &Device) -> Self {
+        Self {
+            net: EnsMlp::new(members, obs_dim + act_dim, hidden, 2 * obs_dim, activation, rng, device),
+            max_logvar: param(Tensor::full([members, 1, obs_dim], 0.5, device), rng),
+            min_logvar: param(Tensor::full([members, 1, obs_dim], -10.0, device), rng),
+        }
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.max_logvar.val().dims()[2]
+    }
+
+    pub fn members(&self) -> usize {
+        self.max_logvar.val().dims()[0]
+    }
+
+    /// `sa [E or 1, B, in]` → (mean, logvar) of the standardised Δs, each `[E, B, D]`.
+    pub fn forward(&self, sa: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+        let d = self.obs_dim();
+        let out = self.net.forward(sa);
+        let [e, b, _] = out.dims();
+        let mean = out.clone().slice([0..e, 0..b, 0..d]);
+        let raw = out.slice([0..e, 0..b, d..2 * d]);
+        let max = self.max_logvar.val();
+        let min = self.min_logvar.val();
+        let logvar = max.clone() - activation::softplus(max - raw, 1.0);
+        let logvar = min.clone() + activation::softplus(logvar - min, 1.0);
+        (mean, logvar)
+    }
+
+    /// The bound penalty added to the NLL: `0.01·(Σ max_logvar − Σ min_logvar)`.
+    pub fn bound_penalty(&self) -> Tensor<1> {
+        (self.max_logvar.val().sum() - self.min_logvar.val().sum()).mul_scalar(0.01)
+    }
+
+    pub fn select_members(&self, keep: &[usize]) -> Self {
+        let device = self.max_logvar.val().device();
+        let idx = int_tensor(keep, &device);
+        Self {
+            net: self.net.select_members(keep),
+            max_logvar: Param::from_tensor(self.max_logvar.val().select(0, idx.clone()).detach()),
+            min_logvar: Param::from_tensor(self.min_logvar.val().select(0, idx).detach()),
+        }
+    }
+}
+
+/// Tanh-squashed Gaussian policy: an MLP giving the pre-tanh mean and log-std.
+#[derive(Module, Debug)]
+pub struct Policy {
+    pub net: EnsMlp,
+    #[module(skip)]
+    pub log_std_min: f32,
+    #[module(skip)]
+    pub log_std_max: f32,
+}
+
+impl Policy {
+    pub fn new(obs_dim: usize, act_dim: usize, hidden: &[usize], activation: Activation, log_std: (f32, f32), rng: &mut ChaCha8Rng, device: &Device) -> Self {
+        Self { net: EnsMlp::new(1, obs_dim, hidden, 2 * act_dim, activation, rng, device), log_std_min: log_std.0, log_std_max: log_std.1 }
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.net.layers[self.net.layers.len() - 1].bias.val().dims()[2] / 2
+    }
+
+    /// Normalised states `[B, D]` → pre-tanh (mean, log_std), each `[B, A]`.
+    pub fn forward(&self, s: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let a = self.act_dim();
+        let out = self.net.forward(s.unsqueeze_dim(0)).squeeze_dim::<2>(0);
+        let b = out.dims()[0];
+        let mean = out.clone().slice([0..b, 0..a]);
+        let raw = out.slice([0..b, a..2 * a]);
+        // Smooth squash of the raw output into [log_std_min, log_std_max].
+        let span = f64::from(self.log_std_max - self.log_std_min);
+        let log_std = (activation::tanh(raw).add_scalar(1.0)).mul_scalar(0.5 * span).add_scalar(f64::from(self.log_std_min));
+        (mean, log_std)
+    }
+
+    /// Reparameterised sample `a = tanh(μ + σ·ε)`; also returns (μ, log σ, u).
+    pub fn sample(&self, s: Tensor<2>, eps: Tensor<2>) -> PolicySample {
+        let (mean, log_std) = self.forward(s);
+        let u = mean.clone() + log_std.clone().exp() * eps;
+        PolicySample { action: activation::tanh(u.clone()), mean, log_std, u }
+    }
+}
+
+/// One draw from the policy with the quantities the losses need.
+#[derive(Debug, Clone)]
+pub struct PolicySample {
+    pub action: Tensor<2>,
+    pub mean: Tensor<2>,
+    pub log_std: Tensor<2>,
+    pub u: Tensor<2>,
+}
+
+impl PolicySample {
+    /// log π(a|s) of the squashed Gaussian, summed over action dims → `[B]`.
+    pub fn log_prob(&self) -> Tensor<1> {
+        let z = (self.u.clone() - self.mean.clone()) / self.log_std.clone().exp();
+        let gauss = (z.powi_scalar(2).mul_scalar(-0.5) - self.log_std.clone()).sub_scalar(0.5 * (2.0 * std::f64::consts::PI).ln());
+        // log(1 − tanh²u) = 2(log 2 − u − softplus(−2u)), numerically stable.
+        let u = self.u.clone();
+        let correction = (u.clone().neg().add_scalar(std::f64::consts::LN_2) - activation::softplus(u.mul_scalar(-2.0), 1.0)).mul_scalar(2.0);
+        (gauss - correction).sum_dim(1).squeeze_dim(1)
+    }
+}
+
+/// KL(N(μ, σ) ‖ N(μ₀, σ₀)) of diagonal Gaussians, summed over the last dim → `[B]`.
+/// Equal to the KL of the tanh-squashed policies (KL is invariant under a bijection).
+pub fn gaussian_kl(mean: Tensor<2>, log_std: Tensor<2>, mean0: Tensor<2>, log_std0: Tensor<2>) -> Tensor<1> {
+    let var_ratio = (log_std.clone() - log_std0.clone()).mul_scalar(2.0).exp();
+    let diff = (mean - mean0) / log_std0.clone().exp();
+    let kl = (log_std0 - log_std) + (var_ratio + diff.powi_scalar(2)).mul_scalar(0.5).sub_scalar(0.5);
+    kl.sum_dim(1).squeeze_dim(1)
+}
+
+/// A float tensor `[rows, cols]` from row-major data.
+pub fn tensor2(data: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(data, [rows, cols]), device)
+}
+
+/// An int index tensor.
+pub fn int_tensor(idx: &[usize], device: &Device) -> Tensor<1, Int> {
+    let v: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
+    Tensor::from_data(TensorData::new(v, [idx.len()]), device)
+}
+
+/// Row-major f32 values of a tensor.
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("data converted to f32")
+}
+
+/// A scalar tensor's value.
+pub fn scalar(t: Tensor<1>) -> f64 {
+    f64::from(t.into_scalar::<f32>())
+}

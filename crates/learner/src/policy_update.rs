@@ -1,0 +1,189 @@
+//! Algorithm 2, step 4(b) — **Policy update** (every step):
+//!
+//! (ii) a batch of dataset (s, a), a' ~ π_t(·|s); (iii) π_loc maximises the model return
+//! ⟨π, E_{P_t}[r_t(τ)|s, ·]⟩ − λb (a' − a)²; (iv) the KL to π_old keeps it in a trust region
+//! (mirror descent, Algorithm 1 line 6):
+//!
+//! loss = −Q̃.mean()/mean|Q̃| + λb·mean‖a' − a‖² + β_KL·KL(π(·|s) ‖ π_old(·|s))
+
+use crate::config::{Planner, PolicyGrad};
+use crate::data::{normals, sample_from};
+use crate::error::{Result, finite};
+use crate::mcp::Mcp;
+use crate::nets::{EnsMlp, PolicySample, gaussian_kl, scalar, tensor2};
+use crate::rollout::{EliteAssignment, model_step, reward_of, step_noise};
+use burn::module::{Module, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::Tensor;
+use std::collections::BTreeMap;
+
+impl Mcp {
+    pub fn policy_update(&mut self) -> Result<BTreeMap<String, f64>> {
+        let m = self.cfg.mcp.clone();
+        let (b, l) = (m.batch, m.rollout_len);
+        let (d, a) = (self.data.obs_dim, self.data.act_dim);
+        let dev = self.device.clone();
+        if self.step % m.kl_refresh == 0 {
+            self.policy_old = self.policy.valid();
+        }
+        let idx = sample_from(&(0..self.data.n).collect::<Vec<_>>(), b, &mut self.rng);
+        let s = tensor2(self.data.gather_obs(&idx), b, d, &dev);
+        let a_data = tensor2(self.data.gather_act(&idx), b, a, &dev);
+        let first = self.policy.sample(s.clone(), tensor2(normals(b * a, &mut self.rng), b, a, &dev));
+
+        let (objective, q_mean) = match (m.policy_grad, m.planner) {
+            (PolicyGrad::Reparam, Planner::Model) => {
+                let q = self.model_return(s.clone(), first.action.clone(), l);
+                normalised_ascent(q)
+            }
+            (PolicyGrad::Reparam, Planner::Value) => {
+                let critic = self.critic.as_ref().map(|c| c.q.clone().no_grad());
+                let q = critic.map(|c| c.forward(Tensor::cat(vec![s.clone(), first.action.clone()], 1).unsqueeze_dim(0)).reshape([b]));
+                normalised_ascent(q.unwrap_or_else(|| Tensor::zeros([b], &dev)))
+            }
+            (PolicyGrad::Reinforce, _) => self.reinforce_objective(s.clone(), l),
+        };
+
+        // λb·mean‖a' − a‖²: TD3-BC-style behaviour cloning towards the dataset action.
+        let bc = (first.action.clone() - a_data).powi_scalar(2).sum_dim(1).mean();
+        // β_KL·KL(π ‖ π_old) of the pre-tanh Gaussians (equal to that of the squashed ones).
+        let (mean_old, log_std_old) = self.policy_old.forward(s.inner());
+        let kl = gaussian_kl(first.mean.clone(), first.log_std.clone(), Tensor::from_inner(mean_old), Tensor::from_inner(log_std_old)).mean();
+        let beta = self.kl_coef();
+        let loss = objective.clone() + bc.clone().mul_scalar(m.lambda_b) + kl.clone().mul_scalar(beta);
+
+        let step = self.step;
+        let mut out = BTreeMap::new();
+        out.insert("policy_loss".into(), finite(step, "policy_loss", scalar(loss.clone()))?);
+        out.insert("q_model".into(), finite(step, "q_model", q_mean)?);
+        out.insert("bc".into(), finite(step, "bc", scalar(bc))?);
+        out.insert("kl".into(), finite(step, "kl", scalar(kl))?);
+        out.insert("beta_kl".into(), beta);
+        let grads = GradientsParams::from_grads(loss.backward(), &self.policy);
+        let policy = self.policy.clone();
+        self.policy = self.policy_optim.step(m.policy_lr, policy, grads);
+        Ok(out)
+    }
+
+    /// Model return Q̃ of a' ~ π and the BC distance mean‖a' − a‖² on the batch that random
+    /// stream `seed` draws (the run's stream is untouched). Diagnostics and tests.
+    pub fn probe_policy(&mut self, seed: u64) -> (f64, f64) {
+        let saved = std::mem::replace(&mut self.rng, crate::mcp::stream(seed, 8));
+        let (b, l) = (self.cfg.mcp.batch, self.cfg.mcp.rollout_len);
+        let (d, a) = (self.data.obs_dim, self.data.act_dim);
+        let dev = self.device.clone();
+        let idx = sample_from(&(0..self.data.n).collect::<Vec<_>>(), b, &mut self.rng);
+        let s = tensor2(self.data.gather_obs(&idx), b, d, &dev);
+        let a_data = tensor2(self.data.gather_act(&idx), b, a, &dev);
+        let first = self.policy.sample(s.clone(), tensor2(normals(b * a, &mut self.rng), b, a, &dev));
+        let q = scalar(self.model_return(s, first.action.clone(), l).mean());
+        let bc = scalar((first.action - a_data).powi_scalar(2).sum_dim(1).mean());
+        self.rng = saved;
+        (q, bc)
+    }
+
+    /// Q̃(s, a') = Σ_{k<l} r_t(s_k, a_k) along an l-step rollout under P_t from (s, a'),
+    /// reparameterised so the gradient reaches π through every action and state.
+    fn model_return(&mut self, s0: Tensor<2>, a0: Tensor<2>, l: usize) -> Tensor<1> {
+        let (b, d) = (s0.dims()[0], self.data.obs_dim);
+        let a_dim = self.data.act_dim;
+        let dev = self.device.clone();
+        let (r, p) = (&self.frozen.reward, &self.frozen.dynamics);
+        let (mut s, mut act) = (s0, a0);
+        let mut q = reward_of(r, s.clone(), act.clone());
+        for _ in 1..l {
+            let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &dev);
+            let noise = step_noise(&assign, d, &mut self.rng, &dev);
+            s = model_step(p, &self.scale, s, act, &assign, Some(noise));
+            act = self.policy.sample(s.clone(), tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &dev)).action;
+            q = q + reward_of(r, s.clone(), act.clone());
+        }
+        q
+    }
+
+    /// The authors' REINFORCE variant: l-step rollouts with each row's elite mean (no gradient
+    /// into the models), standardised returns-to-go as the advantage of log π(a_k|s_k).
+    fn reinforce_objective(&mut self, s0: Tensor<2>, l: usize) -> (Tensor<1>, f64) {
+        let b = s0.dims()[0];
+        let a_dim = self.data.act_dim;
+        let dev = self.device.clone();
+        let inner = dev.clone().inner();
+        let pi = self.policy.valid();
+        let (r, p) = (self.frozen.reward.valid(), self.frozen.dynamics.valid());
+        let scale = crate::rollout::DeltaScale::new(&self.data, &inner);
+        let mut s = s0.inner();
+        let (mut states, mut us, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
+        for k in 0..l {
+            let sample = pi.sample(s.clone(), tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &inner));
+            rewards.push(reward_of(&r, s.clone(), sample.action.clone()));
+            states.push(s.clone());
+            us.push(sample.u);
+            if k + 1 < l {
+                let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &inner);
+                s = model_step(&p, &scale, s, sample.action, &assign, None);
+            }
+        }
+        // Returns-to-go G_k = Σ_{j≥k} r_j, standardised over the batch and k.
+        let rew = Tensor::stack::<2>(rewards, 1); // [B, l]
+        let q_mean = scalar(rew.clone().sum_dim(1).mean());
+        let rtg = rew.flip([1]).cumsum(1).flip([1]);
+        let (var, mean) = rtg.clone().reshape([b * l]).var_mean(0);
+        let adv = (rtg - mean.unsqueeze_dim(0)) / var.sqrt().add_scalar(1e-6).unsqueeze_dim(0);
+        let mut objective = Tensor::<1>::zeros([1], &dev);
+        for k in 0..l {
+            let (mean, log_std) = self.policy.forward(Tensor::from_inner(states[k].clone()));
+            let sample = PolicySample { action: Tensor::zeros([b, a_dim], &dev), mean, log_std, u: Tensor::from_inner(us[k].clone()) };
+            let adv_k = Tensor::<1>::from_inner(adv.clone().slice([0..b, k..k + 1]).reshape([b]));
+            objective = objective - (sample.log_prob() * adv_k).mean().div_scalar(l as f64);
+        }
+        (objective, q_mean)
+    }
+
+    /// TD update of the critic for `planner = "value"`: Q(s,a) ← r_t(s,a) + γ(1−done)·Q̄(s',a'~π).
+    pub fn critic_update(&mut self) -> Result<BTreeMap<String, f64>> {
+        let m = self.cfg.mcp.clone();
+        let b = m.batch;
+        let (d, a) = (self.data.obs_dim, self.data.act_dim);
+        let dev = self.device.clone();
+        let inner = dev.clone().inner();
+        let idx = sample_from(&(0..self.data.n).collect::<Vec<_>>(), b, &mut self.rng);
+        let s = tensor2(self.data.gather_obs(&idx), b, d, &inner);
+        let act = tensor2(self.data.gather_act(&idx), b, a, &inner);
+        let s2 = tensor2(self.data.gather_next_obs(&idx), b, d, &inner);
+        let not_done: Vec<f32> = idx.iter().map(|&i| if self.data.terminal[i] { 0.0 } else { 1.0 }).collect();
+        let not_done = Tensor::<1>::from_floats(not_done.as_slice(), &inner);
+        let r = reward_of(&self.frozen.reward.valid(), s.clone(), act.clone());
+        let a2 = self.policy.valid().sample(s2.clone(), tensor2(normals(b * a, &mut self.rng), b, a, &inner)).action;
+        let Some(critic) = self.critic.as_mut() else { return Ok(BTreeMap::new()) };
+        let q_next = critic.target.forward(Tensor::cat(vec![s2, a2], 1).unsqueeze_dim(0)).reshape([b]);
+        let y = Tensor::<1>::from_inner(r + q_next.mul_scalar(m.gamma) * not_done);
+        let q = critic.q.forward(Tensor::from_inner(Tensor::cat(vec![s, act], 1)).unsqueeze_dim(0)).reshape([b]);
+        let loss = (q - y).powi_scalar(2).mean();
+        let value = finite(self.step, "critic_loss", scalar(loss.clone()))?;
+        let grads = GradientsParams::from_grads(loss.backward(), &critic.q);
+        critic.q = critic.optim.step(m.critic_lr, critic.q.clone(), grads);
+        critic.target = soft_update(&critic.target, &critic.q.valid(), m.target_tau);
+        Ok(BTreeMap::from([("critic_loss".to_string(), value)]))
+    }
+}
+
+/// −Q̃.mean()/mean|Q̃|.detach(): scale-free ascent on the model return (TD3-BC's normaliser).
+fn normalised_ascent(q: Tensor<1>) -> (Tensor<1>, f64) {
+    let q_mean = scalar(q.clone().mean());
+    let q_abs = scalar(q.clone().abs().mean()).max(1e-6);
+    (q.mean().neg().div_scalar(q_abs), q_mean)
+}
+
+/// target ← τ·online + (1 − τ)·target, layer by layer.
+fn soft_update(target: &EnsMlp, online: &EnsMlp, tau: f64) -> EnsMlp {
+    let mix = |t: Tensor<3>, o: Tensor<3>| Param::from_tensor(t.mul_scalar(1.0 - tau) + o.mul_scalar(tau));
+    EnsMlp {
+        layers: target
+            .layers
+            .iter()
+            .zip(&online.layers)
+            .map(|(t, o)| crate::nets::EnsLinear { weight: mix(t.weight.val(), o.weight.val()), bias: mix(t.bias.val(), o.bias.val()) })
+            .collect(),
+        activation: target.activation,
+    }
+}

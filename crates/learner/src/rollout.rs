@@ -1,0 +1,94 @@
+//! Model rollouts shared by steps 3(a) and 3(b): one transition under the dynamics ensemble
+//! with a random elite per row, and the ensemble-mean reward of (s, a) rows.
+
+use crate::data::{TrainData, normals, permutation};
+use crate::nets::{DynamicsEnsemble, RewardEnsemble, int_tensor, tensor2};
+use burn::tensor::{Device, Int, Tensor};
+use rand_chacha::ChaCha8Rng;
+
+/// The trainable or frozen pair (r, P) that rollouts run under.
+#[derive(burn::module::Module, Debug)]
+pub struct Models {
+    pub reward: RewardEnsemble,
+    pub dynamics: DynamicsEnsemble,
+}
+
+/// Which elite each row of a batch uses. Rows are shuffled and dealt to the E elites in equal
+/// groups of G = ⌈B/E⌉ (the last group padded), so one batched matmul evaluates each row under
+/// its own member only: a random elite per row, stratified so every elite gets B/E rows.
+#[derive(Debug, Clone)]
+pub struct EliteAssignment {
+    members: usize,
+    group: usize,
+    /// `[E·G]`: the row each grouped slot reads.
+    gather: Tensor<1, Int>,
+    /// `[B]`: the slot holding each row's result.
+    scatter: Tensor<1, Int>,
+}
+
+impl EliteAssignment {
+    pub fn random(rows: usize, members: usize, rng: &mut ChaCha8Rng, device: &Device) -> Self {
+        let group = rows.div_ceil(members);
+        let perm = permutation(rows, rng);
+        let mut gather = Vec::with_capacity(members * group);
+        let mut scatter = vec![0usize; rows];
+        for slot in 0..members * group {
+            let row = perm[slot % rows];
+            if slot < rows {
+                scatter[row] = slot;
+            }
+            gather.push(row);
+        }
+        Self { members, group, gather: int_tensor(&gather, device), scatter: int_tensor(&scatter, device) }
+    }
+}
+
+/// Δs standardisation as tensors: s̃' = s̃ + μΔ + σΔ·d.
+#[derive(Debug, Clone)]
+pub struct DeltaScale {
+    mean: Tensor<2>,
+    std: Tensor<2>,
+}
+
+impl DeltaScale {
+    pub fn new(data: &TrainData, device: &Device) -> Self {
+        let d = data.obs_dim;
+        Self { mean: tensor2(data.delta_mean.clone(), 1, d, device), std: tensor2(data.delta_std.clone(), 1, d, device) }
+    }
+}
+
+/// s' ~ P(·|s, a) under each row's elite: reparameterised with `noise` (`[E·G, D]` standard
+/// normals), or the elite's mean when `noise` is `None`.
+pub fn model_step(
+    p: &DynamicsEnsemble,
+    scale: &DeltaScale,
+    s: Tensor<2>,
+    a: Tensor<2>,
+    assign: &EliteAssignment,
+    noise: Option<Tensor<2>>,
+) -> Tensor<2> {
+    let [b, d] = s.dims();
+    let sa = Tensor::cat(vec![s.clone(), a], 1);
+    let in_dim = sa.dims()[1];
+    let (e, g) = (assign.members, assign.group);
+    let grouped = sa.select(0, assign.gather.clone()).reshape([e, g, in_dim]);
+    let (mean, logvar) = p.forward(grouped);
+    let delta = match noise {
+        Some(eps) => mean + logvar.mul_scalar(0.5).exp() * eps.reshape([e, g, d]),
+        None => mean,
+    };
+    let delta = delta.reshape([e * g, d]).select(0, assign.scatter.clone());
+    debug_assert_eq!(delta.dims(), [b, d]);
+    s + scale.mean.clone() + scale.std.clone() * delta
+}
+
+/// Standard-normal noise for one model step.
+pub fn step_noise(assign: &EliteAssignment, d: usize, rng: &mut ChaCha8Rng, device: &Device) -> Tensor<2> {
+    let rows = assign.members * assign.group;
+    tensor2(normals(rows * d, rng), rows, d, device)
+}
+
+/// Ensemble-mean r(s, a) of rows → `[B]`.
+pub fn reward_of(r: &RewardEnsemble, s: Tensor<2>, a: Tensor<2>) -> Tensor<1> {
+    r.mean_reward(Tensor::cat(vec![s, a], 1))
+}
