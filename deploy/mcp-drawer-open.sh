@@ -2,13 +2,13 @@
 # The issue-3 experiment: MCP on drawer-open (generated data, 1000 preferences), 3 seeds,
 # reduced budget for a 2-core CPU (see docs/RESULTS.md), each snapshot evaluated locally
 # through the sim-bridge; writes docs/results/mcp-drawer-open.json.
-#   STEPS=10000 SEEDS="0 1 2" deploy/mcp-drawer-open.sh
+#   STEPS=20000 EVERY=2000 SEEDS="0 1 2" deploy/mcp-drawer-open.sh
 set -euo pipefail
 source "$(dirname "$0")/env.sh"
 cd "$MCP_ROOT"
-STEPS=${STEPS:-10000}
+STEPS=${STEPS:-20000}
 SEEDS=${SEEDS:-"0 1 2"}
-EVERY=${EVERY:-2500}
+EVERY=${EVERY:-2000}
 DATA=data/drawer-open/dataset.npz
 PREFS=data/drawer-open/prefs-1000.npz
 [ -f "$DATA" ] && [ -f "$PREFS" ] || { echo "no drawer-open data: run deploy/main.sh first" >&2; exit 1; }

@@ -18,10 +18,16 @@ use zenoh::qos::CongestionControl;
 pub enum BusError {
     #[error("zenoh config `{key}`: {problem}")]
     Config { key: String, problem: String },
-    #[error("cannot reach the zenoh router at {endpoint}: {problem} (is `mcp router` running there?)")]
+    #[error(
+        "cannot reach the zenoh router at {endpoint}: {problem} (is `mcp router` running there?)"
+    )]
     Connect { endpoint: String, problem: String },
     #[error("zenoh {op} on `{key}`: {problem}")]
-    Op { op: &'static str, key: String, problem: String },
+    Op {
+        op: &'static str,
+        key: String,
+        problem: String,
+    },
     #[error("encoding a message: {0}")]
     Codec(#[from] mcp_proto::ProtoError),
 }
@@ -29,7 +35,12 @@ pub enum BusError {
 pub type Result<T, E = BusError> = std::result::Result<T, E>;
 
 fn set(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<()> {
-    config.insert_json5(key, json5).map_err(|e| BusError::Config { key: key.into(), problem: e.to_string() })
+    config
+        .insert_json5(key, json5)
+        .map_err(|e| BusError::Config {
+            key: key.into(),
+            problem: e.to_string(),
+        })
 }
 
 /// Client config: connect to `endpoint` only, no scouting, retry the first connection for
@@ -37,7 +48,11 @@ fn set(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<()> {
 pub fn client_config(endpoint: &str) -> Result<zenoh::Config> {
     let mut c = zenoh::Config::default();
     set(&mut c, "mode", "\"client\"")?;
-    set(&mut c, "connect/endpoints", &serde_json::to_string(&[endpoint]).unwrap_or_default())?;
+    set(
+        &mut c,
+        "connect/endpoints",
+        &serde_json::to_string(&[endpoint]).unwrap_or_default(),
+    )?;
     set(&mut c, "scouting/multicast/enabled", "false")?;
     set(&mut c, "connect/timeout_ms", "10000")?;
     set(&mut c, "connect/exit_on_failure", "true")?;
@@ -48,19 +63,33 @@ pub fn client_config(endpoint: &str) -> Result<zenoh::Config> {
 pub fn router_config(listen: &str) -> Result<zenoh::Config> {
     let mut c = zenoh::Config::default();
     set(&mut c, "mode", "\"router\"")?;
-    set(&mut c, "listen/endpoints", &serde_json::to_string(&[listen]).unwrap_or_default())?;
+    set(
+        &mut c,
+        "listen/endpoints",
+        &serde_json::to_string(&[listen]).unwrap_or_default(),
+    )?;
     set(&mut c, "scouting/multicast/enabled", "false")?;
     Ok(c)
 }
 
 /// Start a router in this process; it routes until the returned session is dropped.
 pub fn open_router(listen: &str) -> Result<zenoh::Session> {
-    zenoh::open(router_config(listen)?).wait().map_err(|e| BusError::Connect { endpoint: listen.into(), problem: e.to_string() })
+    zenoh::open(router_config(listen)?)
+        .wait()
+        .map_err(|e| BusError::Connect {
+            endpoint: listen.into(),
+            problem: e.to_string(),
+        })
 }
 
 /// A client session to the router.
 pub fn open_client(endpoint: &str) -> Result<zenoh::Session> {
-    zenoh::open(client_config(endpoint)?).wait().map_err(|e| BusError::Connect { endpoint: endpoint.into(), problem: e.to_string() })
+    zenoh::open(client_config(endpoint)?)
+        .wait()
+        .map_err(|e| BusError::Connect {
+            endpoint: endpoint.into(),
+            problem: e.to_string(),
+        })
 }
 
 /// A learner's connection: publishes snapshots and metrics, and serves its snapshot store.
@@ -71,13 +100,18 @@ pub struct Bus {
 
 impl std::fmt::Debug for Bus {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Bus").field("zid", &self.session.zid()).finish_non_exhaustive()
+        f.debug_struct("Bus")
+            .field("zid", &self.session.zid())
+            .finish_non_exhaustive()
     }
 }
 
 impl Bus {
     pub fn connect(endpoint: &str) -> Result<Self> {
-        Ok(Self { session: open_client(endpoint)?, stores: Vec::new() })
+        Ok(Self {
+            session: open_client(endpoint)?,
+            stores: Vec::new(),
+        })
     }
 
     pub fn session(&self) -> &zenoh::Session {
@@ -92,14 +126,25 @@ impl Bus {
             .put(&key, encoded)
             .congestion_control(CongestionControl::Block)
             .wait()
-            .map_err(|e| BusError::Op { op: "put", key, problem: e.to_string() })
+            .map_err(|e| BusError::Op {
+                op: "put",
+                key,
+                problem: e.to_string(),
+            })
     }
 
     /// Put training metrics as JSON on `run/{run}/metrics`.
     pub fn publish_metrics(&self, m: &TrainingMetrics) -> Result<()> {
         let key = keys::metrics(&m.run_id);
         let json = codec::encode_json(m)?;
-        self.session.put(&key, json).wait().map_err(|e| BusError::Op { op: "put", key, problem: e.to_string() })
+        self.session
+            .put(&key, json)
+            .wait()
+            .map_err(|e| BusError::Op {
+                op: "put",
+                key,
+                problem: e.to_string(),
+            })
     }
 
     /// Answer queries on `run/{run}/snapshot/*` from the `.snap` files in `dir` (file names
@@ -107,7 +152,15 @@ impl Bus {
     /// scheduled snapshots are answered.
     pub fn serve_store(&mut self, run: &Id, dir: PathBuf) -> Result<()> {
         let key = keys::snapshot(run, None);
-        let queryable = self.session.declare_queryable(&key).wait().map_err(|e| BusError::Op { op: "declare_queryable", key: key.clone(), problem: e.to_string() })?;
+        let queryable = self
+            .session
+            .declare_queryable(&key)
+            .wait()
+            .map_err(|e| BusError::Op {
+                op: "declare_queryable",
+                key: key.clone(),
+                problem: e.to_string(),
+            })?;
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
         let run = run.clone();
@@ -151,7 +204,11 @@ impl Bus {
             stop.store(true, Ordering::Relaxed);
             let _ = h.join();
         }
-        self.session.close().wait().map_err(|e| BusError::Op { op: "close", key: String::new(), problem: e.to_string() })
+        self.session.close().wait().map_err(|e| BusError::Op {
+            op: "close",
+            key: String::new(),
+            problem: e.to_string(),
+        })
     }
 }
 
@@ -164,7 +221,11 @@ pub fn stored_snapshots(dir: &Path) -> Vec<(u64, PathBuf)> {
         .filter_map(|e| {
             let p = e.path();
             let name = p.file_name()?.to_str()?;
-            let step = name.strip_prefix("step-")?.strip_suffix(".snap")?.parse().ok()?;
+            let step = name
+                .strip_prefix("step-")?
+                .strip_suffix(".snap")?
+                .parse()
+                .ok()?;
             Some((step, p))
         })
         .collect();
@@ -173,15 +234,29 @@ pub fn stored_snapshots(dir: &Path) -> Vec<(u64, PathBuf)> {
 }
 
 /// Fetch every stored snapshot of `run` from its learner (a late evaluator's catch-up).
-pub fn fetch_snapshots(session: &zenoh::Session, run: &Id, timeout: std::time::Duration) -> Result<Vec<PolicySnapshot>> {
+pub fn fetch_snapshots(
+    session: &zenoh::Session,
+    run: &Id,
+    timeout: std::time::Duration,
+) -> Result<Vec<PolicySnapshot>> {
     let key = keys::snapshot(run, None);
-    let replies = session.get(&key).timeout(timeout).wait().map_err(|e| BusError::Op { op: "get", key: key.clone(), problem: e.to_string() })?;
+    let replies = session
+        .get(&key)
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| BusError::Op {
+            op: "get",
+            key: key.clone(),
+            problem: e.to_string(),
+        })?;
     let mut out = Vec::new();
     while let Ok(reply) = replies.recv() {
         match reply.result() {
             Ok(sample) => match codec::decode::<PolicySnapshot>(&sample.payload().to_bytes()) {
                 Ok(s) => out.push(s),
-                Err(e) => tracing::warn!(key = %sample.key_expr(), "dropping undecodable snapshot reply: {e}"),
+                Err(e) => {
+                    tracing::warn!(key = %sample.key_expr(), "dropping undecodable snapshot reply: {e}")
+                }
             },
             Err(e) => tracing::warn!("error reply to {key}: {e:?}"),
         }

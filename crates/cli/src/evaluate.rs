@@ -66,11 +66,25 @@ pub struct EvalOutcome {
 
 /// Run `episodes` episodes of `actor` on the pool under `protocol`. Episode `i` resets with
 /// seed `seed·1_000_003 + i`, so results do not depend on the pool's shape.
-pub fn evaluate(pool: &mut EnvPool, actor: &Actor, protocol: EvalProtocol, episodes: u32, seed: u64, step: u64) -> Result<EvalOutcome> {
+pub fn evaluate(
+    pool: &mut EnvPool,
+    actor: &Actor,
+    protocol: EvalProtocol,
+    episodes: u32,
+    seed: u64,
+    step: u64,
+) -> Result<EvalOutcome> {
     let t0 = Instant::now();
     let info = pool.info().clone();
     if info.obs_dim != actor.obs_dim() || info.act_dim != actor.act_dim() {
-        bail!("policy is {}→{} but {} is {}→{}", actor.obs_dim(), actor.act_dim(), info.env_id, info.obs_dim, info.act_dim);
+        bail!(
+            "policy is {}→{} but {} is {}→{}",
+            actor.obs_dim(),
+            actor.act_dim(),
+            info.env_id,
+            info.obs_dim,
+            info.act_dim
+        );
     }
     let n = pool.num_envs();
     let (d, a) = (info.obs_dim, info.act_dim);
@@ -80,12 +94,20 @@ pub fn evaluate(pool: &mut EnvPool, actor: &Actor, protocol: EvalProtocol, episo
     let mut next = 0u32;
     let (mut ret, mut len, mut succ) = (vec![0f64; n], vec![0usize; n], vec![false; n]);
     let (mut successes, mut returns, mut lengths, mut done) = (0u32, 0f64, 0f64, 0u32);
-    let start = |env: usize, next: &mut u32, obs: &mut Vec<f32>, episode_of: &mut Vec<Option<u32>>, pool: &mut EnvPool| -> Result<()> {
+    let start = |env: usize,
+                 next: &mut u32,
+                 obs: &mut Vec<f32>,
+                 episode_of: &mut Vec<Option<u32>>,
+                 pool: &mut EnvPool|
+     -> Result<()> {
         if *next >= episodes {
             episode_of[env] = None;
             return Ok(());
         }
-        let o = pool.reset_envs(&[env], &[seed.wrapping_mul(1_000_003).wrapping_add(u64::from(*next))])?;
+        let o = pool.reset_envs(
+            &[env],
+            &[seed.wrapping_mul(1_000_003).wrapping_add(u64::from(*next))],
+        )?;
         obs[env * d..(env + 1) * d].copy_from_slice(&o);
         episode_of[env] = Some(*next);
         *next += 1;
@@ -104,7 +126,10 @@ pub fn evaluate(pool: &mut EnvPool, actor: &Actor, protocol: EvalProtocol, episo
             ret[e] += batch.reward[e];
             len[e] += 1;
             succ[e] |= batch.success[e];
-            let end = batch.terminated[e] || batch.truncated[e] || len[e] >= info.horizon || (protocol.stop_at_success() && succ[e]);
+            let end = batch.terminated[e]
+                || batch.truncated[e]
+                || len[e] >= info.horizon
+                || (protocol.stop_at_success() && succ[e]);
             if end {
                 successes += u32::from(succ[e]);
                 returns += ret[e];
@@ -127,7 +152,10 @@ pub fn evaluate(pool: &mut EnvPool, actor: &Actor, protocol: EvalProtocol, episo
 
 pub fn eval(a: EvalArgs) -> Result<()> {
     let files: Vec<(u64, PathBuf)> = match (&a.run_dir, &a.snapshot) {
-        (Some(dir), None) => mcp_bus::stored_snapshots(&dir.join("snapshots")).into_iter().filter(|(s, _)| *s >= a.from_step).collect(),
+        (Some(dir), None) => mcp_bus::stored_snapshots(&dir.join("snapshots"))
+            .into_iter()
+            .filter(|(s, _)| *s >= a.from_step)
+            .collect(),
         (None, Some(f)) => vec![(0, f.clone())],
         _ => bail!("give --run-dir or --snapshot"),
     };
@@ -139,22 +167,44 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     let device = inference_device();
     let mut pool: Option<EnvPool> = None;
     let mut out_file = match &a.run_dir {
-        Some(dir) => Some(std::fs::OpenOptions::new().create(true).append(true).open(dir.join("evals.jsonl")).context("opening evals.jsonl")?),
+        Some(dir) => Some(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(dir.join("evals.jsonl"))
+                .context("opening evals.jsonl")?,
+        ),
         None => None,
     };
     for (_, path) in files {
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
-        let snap: PolicySnapshot = mcp_proto::codec::decode(&bytes).with_context(|| format!("decoding {}", path.display()))?;
+        let snap: PolicySnapshot = mcp_proto::codec::decode(&bytes)
+            .with_context(|| format!("decoding {}", path.display()))?;
         if !snap.scheduled && a.run_dir.is_some() {
             continue;
         }
         let actor = Actor::from_snapshot(&snap, &device)?;
         if pool.is_none() {
-            pool = Some(EnvPool::spawn(&BridgeConfig::discover()?, &snap.task, a.workers, a.envs_per_worker)?);
+            pool = Some(EnvPool::spawn(
+                &BridgeConfig::discover()?,
+                &snap.task,
+                a.workers,
+                a.envs_per_worker,
+            )?);
         }
-        let Some(p) = pool.as_mut() else { bail!("no env pool") };
+        let Some(p) = pool.as_mut() else {
+            bail!("no env pool")
+        };
         let r = evaluate(p, &actor, protocol, episodes, a.seed, snap.step)?;
-        println!("step {:>7}: success {:5.1} %  return {:8.1}  length {:5.1}  ({} episodes, {:.1} s)", r.step, 100.0 * r.success_rate, r.mean_return, r.mean_length, r.episodes, r.wall_s);
+        println!(
+            "step {:>7}: success {:5.1} %  return {:8.1}  length {:5.1}  ({} episodes, {:.1} s)",
+            r.step,
+            100.0 * r.success_rate,
+            r.mean_return,
+            r.mean_length,
+            r.episodes,
+            r.wall_s
+        );
         if let Some(f) = out_file.as_mut() {
             let mut v = serde_json::to_value(&r)?;
             v["protocol"] = serde_json::to_value(protocol)?;

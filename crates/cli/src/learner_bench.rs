@@ -45,7 +45,12 @@ pub fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
     let data = TrainData::new(&dataset, &prefs)?;
     let cfg = LearnerConfig::for_task(&a.task).0.apply(None, &a.set)?;
     let device = training_device();
-    println!("backend {}; pre-training (reward {} epochs, dynamics ≤ {} epochs)…", backend_name(), cfg.reward.epochs, cfg.dynamics.max_epochs);
+    println!(
+        "backend {}; pre-training (reward {} epochs, dynamics ≤ {} epochs)…",
+        backend_name(),
+        cfg.reward.epochs,
+        cfg.dynamics.max_epochs
+    );
     let hat = pretrain(&cfg, &data, &device, &mut Quiet)?;
     println!(
         "reward MLE {:.1} s (holdout acc {:.3}), dynamics MLE {:.1} s ({} epochs)",
@@ -57,14 +62,27 @@ pub fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
     let mut fields = Map::new();
     fields.insert("backend".into(), backend_name().into());
     fields.insert("reward_pretrain_s".into(), json!(hat.reward_report.seconds));
-    fields.insert("dynamics_pretrain_s".into(), json!(hat.dynamics_report.seconds));
+    fields.insert(
+        "dynamics_pretrain_s".into(),
+        json!(hat.dynamics_report.seconds),
+    );
     fields.insert("reward_epochs".into(), json!(cfg.reward.epochs));
     fields.insert("dynamics_epochs".into(), json!(hat.dynamics_report.epochs));
-    fields.insert("threads".into(), json!(std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)));
+    fields.insert(
+        "threads".into(),
+        json!(
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        ),
+    );
     let variants: [(&str, Vec<&str>); 3] = [
         ("default", vec![]),
         ("period1", vec!["mcp.model_update_period=1"]),
-        ("reinforce", vec!["mcp.policy_grad=\"reinforce\"", "mcp.rollout_len=2"]),
+        (
+            "reinforce",
+            vec!["mcp.policy_grad=\"reinforce\"", "mcp.rollout_len=2"],
+        ),
     ];
     for (name, sets) in variants {
         let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
@@ -74,8 +92,14 @@ pub fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
         for _ in 0..10 {
             mcp.train_step()?;
         }
-        let model_s = time_n(20, || mcp.conservative_model_update().map(|_| ()).map_err(Into::into))?;
-        let policy_s = time_n(a.steps.min(200), || mcp.policy_update().map(|_| ()).map_err(Into::into))?;
+        let model_s = time_n(20, || {
+            mcp.conservative_model_update()
+                .map(|_| ())
+                .map_err(Into::into)
+        })?;
+        let policy_s = time_n(a.steps.min(200), || {
+            mcp.policy_update().map(|_| ()).map_err(Into::into)
+        })?;
         let whole = time_n(a.steps, || mcp.train_step().map(|_| ()).map_err(Into::into))?;
         let sps = 1.0 / whole;
         println!(
@@ -83,7 +107,11 @@ pub fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
             model_s * 1e3,
             policy_s * 1e3
         );
-        let prefix = if name == "default" { String::new() } else { format!("{name}_") };
+        let prefix = if name == "default" {
+            String::new()
+        } else {
+            format!("{name}_")
+        };
         fields.insert(format!("{prefix}mcp_steps_per_s"), json!(sps));
         fields.insert(format!("{prefix}model_update_ms"), json!(model_s * 1e3));
         fields.insert(format!("{prefix}policy_update_ms"), json!(policy_s * 1e3));

@@ -6,6 +6,7 @@ mod evaluate;
 mod learner_bench;
 mod pyrun;
 mod results;
+mod summarize;
 mod train;
 
 use anyhow::Result;
@@ -36,12 +37,16 @@ enum Command {
     BenchBridge(bench::BenchBridgeArgs),
     /// Train one MCP run (a learner node); publishes snapshots and metrics with --router.
     Train(train::TrainArgs),
+    /// Behaviour cloning with MCP's policy network (does BC already solve this dataset?).
+    Bc(train::BcArgs),
     /// Evaluate policy snapshots in simulation (SPEC §5).
     Eval(evaluate::EvalArgs),
     /// Run a zenoh router (every other node connects to it as a client).
     Router(RouterArgs),
     /// Benchmark MCP gradient steps/s (model vs policy update) and pre-training times.
     BenchLearner(learner_bench::BenchLearnerArgs),
+    /// Score runs from their evaluations (mean of the last 5) and write the result file.
+    Summarize(summarize::SummarizeArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -76,7 +81,9 @@ fn main() -> Result<()> {
         Command::BenchBridge(a) => bench::bench_bridge(a),
         Command::Train(a) => train::train(a),
         Command::Eval(a) => evaluate::eval(a),
+        Command::Bc(a) => train::bc(a),
         Command::Router(a) => router(a),
         Command::BenchLearner(a) => learner_bench::bench_learner(a),
+        Command::Summarize(a) => summarize::summarize(a),
     }
 }

@@ -47,9 +47,9 @@ pub struct TrainArgs {
     #[arg(long)]
     pub steps: Option<u64>,
     /// Snapshot (and evaluation-schedule) period, in steps.
-    #[arg(long, default_value_t = 5000)]
+    #[arg(long, default_value_t = 5000, value_parser = clap::value_parser!(u64).range(1..))]
     pub snapshot_every: u64,
-    #[arg(long, default_value_t = 5000)]
+    #[arg(long, default_value_t = 5000, value_parser = clap::value_parser!(u64).range(1..))]
     pub checkpoint_every: u64,
     /// Continue from the run directory's checkpoint.
     #[arg(long)]
@@ -73,9 +73,11 @@ impl Progress for Bar {
     fn update(&mut self, phase: &str, done: u64, total: u64, msg: &str) {
         let bar = self.bar.get_or_insert_with(|| {
             let b = ProgressBar::new(total).with_style(
-                ProgressStyle::with_template("{spinner} {prefix:>9} [{bar:25}] {pos}/{len} {per_sec} ETA {eta} {msg}")
-                    .unwrap_or_else(|_| ProgressStyle::default_bar())
-                    .progress_chars("=> "),
+                ProgressStyle::with_template(
+                    "{spinner} {prefix:>9} [{bar:25}] {pos}/{len} {per_sec} ETA {eta} {msg}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
             );
             b.set_prefix(phase.to_string());
             b
@@ -97,9 +99,18 @@ fn task_of(a: &TrainArgs) -> Result<String> {
         return Ok(t.clone());
     }
     let summary = PathBuf::from(format!("{}.json", a.data.display()));
-    let text = std::fs::read_to_string(&summary).with_context(|| format!("no --task given and no summary {} to read it from", summary.display()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", summary.display()))?;
-    v.get("task").and_then(|t| t.as_str()).map(str::to_string).with_context(|| format!("{} has no `task`", summary.display()))
+    let text = std::fs::read_to_string(&summary).with_context(|| {
+        format!(
+            "no --task given and no summary {} to read it from",
+            summary.display()
+        )
+    })?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", summary.display()))?;
+    v.get("task")
+        .and_then(|t| t.as_str())
+        .map(str::to_string)
+        .with_context(|| format!("{} has no `task`", summary.display()))
 }
 
 /// The run's config: saved config on resume, else Table 7 defaults for the task + TOML + `--set`.
@@ -113,8 +124,13 @@ fn run_config(a: &TrainArgs, task: &str, dir: &Path) -> Result<LearnerConfig> {
         sets.push(format!("mcp.steps={s}"));
     }
     if a.resume {
-        let text = std::fs::read_to_string(&saved).with_context(|| format!("--resume: {} is missing", saved.display()))?;
-        let only_steps: Vec<String> = sets.iter().filter(|s| s.starts_with("mcp.steps=")).cloned().collect();
+        let text = std::fs::read_to_string(&saved)
+            .with_context(|| format!("--resume: {} is missing", saved.display()))?;
+        let only_steps: Vec<String> = sets
+            .iter()
+            .filter(|s| s.starts_with("mcp.steps="))
+            .cloned()
+            .collect();
         if only_steps.len() != sets.len() || a.config.is_some() {
             bail!("--resume continues the saved config; only --steps may change it");
         }
@@ -122,10 +138,15 @@ fn run_config(a: &TrainArgs, task: &str, dir: &Path) -> Result<LearnerConfig> {
     }
     let (base, known) = LearnerConfig::for_task(task);
     if !known {
-        tracing::warn!(task, "no per-task λ in the paper's Table 7; using Table 6 defaults (λ1=1, λ2=0.01, λb=1)");
+        tracing::warn!(
+            task,
+            "no per-task λ in the paper's Table 7; using Table 6 defaults (λ1=1, λ2=0.01, λb=1)"
+        );
     }
     let text = match &a.config {
-        Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
+        Some(p) => {
+            Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?)
+        }
         None => None,
     };
     Ok(base.apply(text.as_deref(), &sets)?)
@@ -140,13 +161,21 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let t0 = Instant::now();
     let task = task_of(&a)?;
     let dir = a.run_dir.clone();
-    std::fs::create_dir_all(dir.join("snapshots")).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::create_dir_all(dir.join("snapshots"))
+        .with_context(|| format!("creating {}", dir.display()))?;
     let ckpt = dir.join("checkpoint.bin");
     if !a.resume && ckpt.exists() {
-        bail!("{} already holds a run (checkpoint.bin); pass --resume to continue it or use a new --run-dir", dir.display());
+        bail!(
+            "{} already holds a run (checkpoint.bin); pass --resume to continue it or use a new --run-dir",
+            dir.display()
+        );
     }
     let cfg = run_config(&a, &task, &dir)?;
-    let run_name = a.run_id.clone().unwrap_or_else(|| dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into()));
+    let run_name = a.run_id.clone().unwrap_or_else(|| {
+        dir.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "run".into())
+    });
     let run_id = Id::new(&run_name).with_context(|| format!("run id `{run_name}`"))?;
     std::fs::write(dir.join("config.toml"), cfg.to_toml()).context("writing config.toml")?;
 
@@ -166,7 +195,11 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let mut bar = Bar { bar: None };
 
     let pre_path = dir.join("pretrained.bin");
-    let cached = if pre_path.exists() { load_pretrained(&pre_path, &cfg, &data)? } else { None };
+    let cached = if pre_path.exists() {
+        load_pretrained(&pre_path, &cfg, &data)?
+    } else {
+        None
+    };
     let hat = match cached {
         Some(h) => {
             tracing::info!("reusing r̂, P̂ from {}", pre_path.display());
@@ -183,10 +216,17 @@ pub fn train(a: TrainArgs) -> Result<()> {
         "data_success": data.episode_success,
         "reward": hat.reward_report, "dynamics": hat.dynamics_report,
     });
-    std::fs::write(dir.join("pretrain.json"), serde_json::to_string_pretty(&report)?).context("writing pretrain.json")?;
+    std::fs::write(
+        dir.join("pretrain.json"),
+        serde_json::to_string_pretty(&report)?,
+    )
+    .context("writing pretrain.json")?;
     println!(
         "reward MLE: holdout accuracy {} ({} pairs), {:.1} s; dynamics MLE: {} epochs, elite holdout MSE {:.4}, {:.1} s",
-        hat.reward_report.holdout_accuracy.map(|x| format!("{:.1} %", 100.0 * x)).unwrap_or_else(|| "n/a".into()),
+        hat.reward_report
+            .holdout_accuracy
+            .map(|x| format!("{:.1} %", 100.0 * x))
+            .unwrap_or_else(|| "n/a".into()),
         hat.reward_report.holdout_pairs,
         hat.reward_report.seconds,
         hat.dynamics_report.epochs,
@@ -203,24 +243,39 @@ pub fn train(a: TrainArgs) -> Result<()> {
     };
     let norm = mcp.data().norm.clone();
     let total = mcp.total_steps();
-    let mut metrics_file = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("metrics.jsonl")).context("opening metrics.jsonl")?;
-    let publish_snapshot = |mcp: &Mcp, bus: &mut Option<mcp_bus::Bus>, step: u64| -> Result<PolicySnapshot> {
-        let scheduled = step % a.snapshot_every == 0 || step == total;
-        let snap = make_snapshot(mcp.policy(), &norm, run_id.clone(), step, scheduled, "mcp", &task)?;
-        let bytes = mcp_proto::codec::encode(&snap)?;
-        std::fs::write(snapshot_path(&dir, step), &bytes).context("writing snapshot")?;
-        if let Some(b) = bus.as_mut() {
-            b.publish_snapshot(&snap, bytes)?;
-        }
-        Ok(snap)
-    };
+    let mut metrics_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("metrics.jsonl"))
+        .context("opening metrics.jsonl")?;
+    let publish_snapshot =
+        |mcp: &Mcp, bus: &mut Option<mcp_bus::Bus>, step: u64| -> Result<PolicySnapshot> {
+            let scheduled = step.is_multiple_of(a.snapshot_every) || step == total;
+            let snap = make_snapshot(
+                mcp.policy(),
+                &norm,
+                run_id.clone(),
+                step,
+                scheduled,
+                "mcp",
+                &task,
+            )?;
+            let bytes = mcp_proto::codec::encode(&snap)?;
+            std::fs::write(snapshot_path(&dir, step), &bytes).context("writing snapshot")?;
+            if let Some(b) = bus.as_mut() {
+                b.publish_snapshot(&snap, bytes)?;
+            }
+            Ok(snap)
+        };
     if mcp.step_count() == 0 {
         publish_snapshot(&mcp, &mut bus, 0)?;
     }
     let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template("{spinner} mcp [{bar:25}] {pos}/{len} {per_sec} ETA {eta} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{spinner} mcp [{bar:25}] {pos}/{len} {per_sec} ETA {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
     );
     bar.set_position(mcp.step_count());
     let start_step = mcp.step_count();
@@ -231,7 +286,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         last.extend(m.values);
         let step = m.step;
         bar.set_position(step);
-        if step % 100 == 0 || step == total {
+        if step.is_multiple_of(100) || step == total {
             let sps = (step - start_step) as f64 / loop_t0.elapsed().as_secs_f64().max(1e-9);
             bar.set_message(format!(
                 "q {:.3} bc {:.4} e1 {:.3} e2 {:.3}",
@@ -240,37 +295,159 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 last.get("e1").copied().unwrap_or(f64::NAN),
                 last.get("e2").copied().unwrap_or(f64::NAN)
             ));
-            let tm = TrainingMetrics { run_id: run_id.clone(), step, total_steps: total, phase: "mcp".into(), steps_per_s: sps, wall_s: t0.elapsed().as_secs_f64(), values: last.clone() };
-            writeln!(metrics_file, "{}", String::from_utf8_lossy(&mcp_proto::codec::encode_json(&tm)?)).context("writing metrics.jsonl")?;
+            let tm = TrainingMetrics {
+                run_id: run_id.clone(),
+                step,
+                total_steps: total,
+                phase: "mcp".into(),
+                steps_per_s: sps,
+                wall_s: t0.elapsed().as_secs_f64(),
+                values: last.clone(),
+            };
+            writeln!(
+                metrics_file,
+                "{}",
+                String::from_utf8_lossy(&mcp_proto::codec::encode_json(&tm)?)
+            )
+            .context("writing metrics.jsonl")?;
             if let Some(b) = bus.as_mut() {
                 b.publish_metrics(&tm)?;
             }
         }
-        if step % a.snapshot_every == 0 || step == total {
+        if step.is_multiple_of(a.snapshot_every) || step == total {
             publish_snapshot(&mcp, &mut bus, step)?;
         }
-        if step % a.checkpoint_every == 0 || step == total {
+        if step.is_multiple_of(a.checkpoint_every) || step == total {
             mcp.save_checkpoint(&ckpt)?;
         }
         if a.stop_after.is_some_and(|n| step - start_step >= n) {
             bar.abandon();
-            println!("stopped after {} steps (--stop-after) at step {step}", step - start_step);
+            println!(
+                "stopped after {} steps (--stop-after) at step {step}",
+                step - start_step
+            );
             return Ok(());
         }
     }
     bar.finish();
     let sps = (total - start_step) as f64 / loop_t0.elapsed().as_secs_f64().max(1e-9);
-    println!("done: {total} steps, {sps:.1} steps/s, run dir {}", dir.display());
+    println!(
+        "done: {total} steps, {sps:.1} steps/s, run dir {}",
+        dir.display()
+    );
     if let Some(b) = bus.as_mut() {
-        let tm = TrainingMetrics { run_id: run_id.clone(), step: total, total_steps: total, phase: "done".into(), steps_per_s: sps, wall_s: t0.elapsed().as_secs_f64(), values: last };
+        let tm = TrainingMetrics {
+            run_id: run_id.clone(),
+            step: total,
+            total_steps: total,
+            phase: "done".into(),
+            steps_per_s: sps,
+            wall_s: t0.elapsed().as_secs_f64(),
+            values: last,
+        };
         b.publish_metrics(&tm)?;
     }
     if let Some(b) = bus {
         if a.linger > 0 {
-            println!("serving stored snapshots for {} s more (--linger)", a.linger);
+            println!(
+                "serving stored snapshots for {} s more (--linger)",
+                a.linger
+            );
             std::thread::sleep(std::time::Duration::from_secs(a.linger));
         }
         b.close()?;
     }
+    Ok(())
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct BcArgs {
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Task the data comes from; read from `<data>.json` when omitted.
+    #[arg(long)]
+    pub task: Option<String>,
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    #[arg(long, default_value_t = 10_000)]
+    pub steps: u64,
+    #[arg(long, default_value_t = 3e-4)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Snapshot period (each is evaluated by `mcp eval --run-dir`).
+    #[arg(long, default_value_t = 2000)]
+    pub snapshot_every: u64,
+}
+
+/// `mcp bc`: behaviour cloning with MCP's policy net, snapshots for `mcp eval`.
+pub fn bc(a: BcArgs) -> Result<()> {
+    let targs = TrainArgs {
+        data: a.data.clone(),
+        prefs: PathBuf::new(),
+        task: a.task.clone(),
+        run_dir: a.run_dir.clone(),
+        run_id: None,
+        config: None,
+        set: vec![],
+        seed: None,
+        steps: None,
+        snapshot_every: a.snapshot_every,
+        checkpoint_every: a.snapshot_every,
+        resume: false,
+        router: None,
+        linger: 0,
+        stop_after: None,
+    };
+    let task = task_of(&targs)?;
+    let dataset = Dataset::load(&a.data)?;
+    // BC ignores preferences; a one-pair placeholder set satisfies the training view.
+    let prefs = Preferences {
+        idx0: vec![0],
+        idx1: vec![0],
+        segment_len: 1,
+        labels: vec![0.5],
+    };
+    let data = TrainData::new(&dataset, &prefs)?;
+    let cfg = LearnerConfig::for_task(&task)
+        .0
+        .apply(None, &[format!("seed={}", a.seed)])?;
+    std::fs::create_dir_all(a.run_dir.join("snapshots"))
+        .with_context(|| format!("creating {}", a.run_dir.display()))?;
+    let run_name = a
+        .run_dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "bc".into());
+    let run_id = Id::new(&run_name).with_context(|| format!("run id `{run_name}`"))?;
+    let device = training_device();
+    let mut bar = Bar { bar: None };
+    let t0 = Instant::now();
+    let mut write = |step: u64, p: &mcp_learner::nets::Policy| -> mcp_learner::Result<()> {
+        let snap = make_snapshot(p, &data.norm, run_id.clone(), step, true, "bc", &task)?;
+        let bytes = mcp_proto::codec::encode(&snap)
+            .map_err(|e| mcp_learner::LearnerError::Snapshot(e.to_string()))?;
+        let path = snapshot_path(&a.run_dir, step);
+        std::fs::write(&path, bytes).map_err(|source| mcp_learner::LearnerError::Io {
+            path: path.display().to_string(),
+            source,
+        })
+    };
+    mcp_learner::bc::behaviour_cloning(
+        &cfg,
+        &data,
+        a.steps,
+        a.lr,
+        a.snapshot_every,
+        &device,
+        &mut bar,
+        &mut write,
+    )?;
+    println!(
+        "bc: {} steps in {:.1} s, snapshots in {}",
+        a.steps,
+        t0.elapsed().as_secs_f64(),
+        a.run_dir.join("snapshots").display()
+    );
     Ok(())
 }

@@ -4,9 +4,9 @@
 
 use crate::config::LearnerConfig;
 use crate::data::TrainData;
+use crate::dynamics_mle::DynamicsReport;
 use crate::error::{LearnerError, Result};
 use crate::mcp::{Critic, Mcp, Pretrained, load_module, module_bytes, write_atomic};
-use crate::dynamics_mle::DynamicsReport;
 use crate::nets::{DynamicsEnsemble, EnsMlp, RewardEnsemble};
 use crate::reward_mle::RewardReport;
 use crate::rollout::Models;
@@ -55,37 +55,78 @@ fn bin() -> bincode::config::Configuration {
 }
 
 fn ckpt_err(path: &Path, problem: impl std::fmt::Display) -> LearnerError {
-    LearnerError::Checkpoint { path: path.display().to_string(), problem: problem.to_string() }
+    LearnerError::Checkpoint {
+        path: path.display().to_string(),
+        problem: problem.to_string(),
+    }
 }
 
 fn pretrain_key(cfg: &LearnerConfig) -> String {
-    format!("seed = {}\n{}\n{}", cfg.seed, toml::to_string(&cfg.reward).unwrap_or_default(), toml::to_string(&cfg.dynamics).unwrap_or_default())
+    format!(
+        "seed = {}\n{}\n{}",
+        cfg.seed,
+        toml::to_string(&cfg.reward).unwrap_or_default(),
+        toml::to_string(&cfg.dynamics).unwrap_or_default()
+    )
 }
 
 fn read(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|source| LearnerError::Io { path: path.display().to_string(), source })
+    std::fs::read(path).map_err(|source| LearnerError::Io {
+        path: path.display().to_string(),
+        source,
+    })
 }
 
 fn optim_bytes(o: &burn::optim::ModuleOptimizer) -> Result<Vec<u8>> {
-    o.into_bytes().map(|b| b.to_vec()).map_err(|e| LearnerError::Snapshot(e.to_string()))
+    o.into_bytes()
+        .map(|b| b.to_vec())
+        .map_err(|e| LearnerError::Snapshot(e.to_string()))
 }
 
-fn load_optim(o: burn::optim::ModuleOptimizer, bytes: &[u8], path: &Path) -> Result<burn::optim::ModuleOptimizer> {
-    o.from_bytes(Bytes::from_bytes_vec(bytes.to_vec())).map_err(|e| ckpt_err(path, format!("optimizer state: {e}")))
+fn load_optim(
+    o: burn::optim::ModuleOptimizer,
+    bytes: &[u8],
+    path: &Path,
+) -> Result<burn::optim::ModuleOptimizer> {
+    o.from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
+        .map_err(|e| ckpt_err(path, format!("optimizer state: {e}")))
 }
 
 fn reward_template(cfg: &LearnerConfig, data: &TrainData, device: &Device) -> RewardEnsemble {
     let r = &cfg.reward;
-    RewardEnsemble { net: EnsMlp::new(r.members, data.sa_dim(), &r.hidden, 1, r.activation, &mut crate::mcp::stream(0, 98), device) }
+    RewardEnsemble {
+        net: EnsMlp::new(
+            r.members,
+            data.sa_dim(),
+            &r.hidden,
+            1,
+            r.activation,
+            &mut crate::mcp::stream(0, 98),
+            device,
+        ),
+    }
 }
 
 fn dynamics_template(cfg: &LearnerConfig, data: &TrainData, device: &Device) -> DynamicsEnsemble {
     let d = &cfg.dynamics;
-    DynamicsEnsemble::new(d.elites, data.obs_dim, data.act_dim, &d.hidden, d.activation, &mut crate::mcp::stream(0, 98), device)
+    DynamicsEnsemble::new(
+        d.elites,
+        data.obs_dim,
+        data.act_dim,
+        &d.hidden,
+        d.activation,
+        &mut crate::mcp::stream(0, 98),
+        device,
+    )
 }
 
 /// Save r̂, P̂ and their reports.
-pub fn save_pretrained(path: &Path, cfg: &LearnerConfig, data: &TrainData, hat: &Pretrained) -> Result<()> {
+pub fn save_pretrained(
+    path: &Path,
+    cfg: &LearnerConfig,
+    data: &TrainData,
+    hat: &Pretrained,
+) -> Result<()> {
     let file = PretrainedFile {
         magic: MAGIC.into(),
         version: CKPT_VERSION,
@@ -94,7 +135,8 @@ pub fn save_pretrained(path: &Path, cfg: &LearnerConfig, data: &TrainData, hat: 
         reward_hat: module_bytes(&hat.reward_hat)?,
         dynamics_hat: module_bytes(&hat.dynamics_hat)?,
         reward_report: serde_json::to_string(&hat.reward_report).map_err(|e| ckpt_err(path, e))?,
-        dynamics_report: serde_json::to_string(&hat.dynamics_report).map_err(|e| ckpt_err(path, e))?,
+        dynamics_report: serde_json::to_string(&hat.dynamics_report)
+            .map_err(|e| ckpt_err(path, e))?,
     };
     let bytes = bincode::serde::encode_to_vec(&file, bin()).map_err(|e| ckpt_err(path, e))?;
     write_atomic(path, &bytes)
@@ -102,24 +144,48 @@ pub fn save_pretrained(path: &Path, cfg: &LearnerConfig, data: &TrainData, hat: 
 
 /// Load r̂, P̂ saved by [`save_pretrained`] for this config and data; `Ok(None)` when the file
 /// was made with another seed or step-1/2 config (the caller retrains).
-pub fn load_pretrained(path: &Path, cfg: &LearnerConfig, data: &TrainData) -> Result<Option<Pretrained>> {
+pub fn load_pretrained(
+    path: &Path,
+    cfg: &LearnerConfig,
+    data: &TrainData,
+) -> Result<Option<Pretrained>> {
     let bytes = read(path)?;
-    let (file, _): (PretrainedFile, usize) = bincode::serde::decode_from_slice(&bytes, bin()).map_err(|e| ckpt_err(path, format!("not a pretrained-model file: {e}")))?;
+    let (file, _): (PretrainedFile, usize) = bincode::serde::decode_from_slice(&bytes, bin())
+        .map_err(|e| ckpt_err(path, format!("not a pretrained-model file: {e}")))?;
     if file.magic != MAGIC || file.version != CKPT_VERSION {
-        return Err(ckpt_err(path, format!("format {} v{} is not {MAGIC} v{CKPT_VERSION}", file.magic, file.version)));
+        return Err(ckpt_err(
+            path,
+            format!(
+                "format {} v{} is not {MAGIC} v{CKPT_VERSION}",
+                file.magic, file.version
+            ),
+        ));
     }
     if file.fingerprint != data.fingerprint {
-        return Err(ckpt_err(path, "it was trained on a different dataset or preference file"));
+        return Err(ckpt_err(
+            path,
+            "it was trained on a different dataset or preference file",
+        ));
     }
     if file.key != pretrain_key(cfg) {
         return Ok(None);
     }
     let inner = crate::device::inference_device();
     Ok(Some(Pretrained {
-        reward_hat: load_module(reward_template(cfg, data, &inner), &file.reward_hat, "reward_hat")?,
-        dynamics_hat: load_module(dynamics_template(cfg, data, &inner), &file.dynamics_hat, "dynamics_hat")?,
-        reward_report: serde_json::from_str::<RewardReport>(&file.reward_report).map_err(|e| ckpt_err(path, e))?,
-        dynamics_report: serde_json::from_str::<DynamicsReport>(&file.dynamics_report).map_err(|e| ckpt_err(path, e))?,
+        reward_hat: load_module(
+            reward_template(cfg, data, &inner),
+            &file.reward_hat,
+            "reward_hat",
+        )?,
+        dynamics_hat: load_module(
+            dynamics_template(cfg, data, &inner),
+            &file.dynamics_hat,
+            "dynamics_hat",
+        )?,
+        reward_report: serde_json::from_str::<RewardReport>(&file.reward_report)
+            .map_err(|e| ckpt_err(path, e))?,
+        dynamics_report: serde_json::from_str::<DynamicsReport>(&file.dynamics_report)
+            .map_err(|e| ckpt_err(path, e))?,
     }))
 }
 
@@ -127,7 +193,11 @@ impl Mcp {
     /// Write the loop state atomically: a crash mid-write leaves the previous checkpoint.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
         let critic = match &self.critic {
-            Some(c) => Some((module_bytes(&c.q)?, module_bytes(&c.target)?, optim_bytes(&c.optim)?)),
+            Some(c) => Some((
+                module_bytes(&c.q)?,
+                module_bytes(&c.target)?,
+                optim_bytes(&c.optim)?,
+            )),
             None => None,
         };
         let file = CheckpointFile {
@@ -152,28 +222,56 @@ impl Mcp {
 
     /// Continue a run from a checkpoint. The config must match the one it was written with
     /// (except `mcp.steps`, which may grow); the data must be the same.
-    pub fn resume(cfg: LearnerConfig, data: TrainData, hat: Pretrained, device: Device, path: &Path) -> Result<Self> {
+    pub fn resume(
+        cfg: LearnerConfig,
+        data: TrainData,
+        hat: Pretrained,
+        device: Device,
+        path: &Path,
+    ) -> Result<Self> {
         let bytes = read(path)?;
-        let (file, _): (CheckpointFile, usize) = bincode::serde::decode_from_slice(&bytes, bin()).map_err(|e| ckpt_err(path, format!("not a checkpoint: {e}")))?;
+        let (file, _): (CheckpointFile, usize) =
+            bincode::serde::decode_from_slice(&bytes, bin())
+                .map_err(|e| ckpt_err(path, format!("not a checkpoint: {e}")))?;
         if file.magic != MAGIC || file.version != CKPT_VERSION {
-            return Err(ckpt_err(path, format!("format {} v{} is not {MAGIC} v{CKPT_VERSION}", file.magic, file.version)));
+            return Err(ckpt_err(
+                path,
+                format!(
+                    "format {} v{} is not {MAGIC} v{CKPT_VERSION}",
+                    file.magic, file.version
+                ),
+            ));
         }
         if file.fingerprint != data.fingerprint {
-            return Err(ckpt_err(path, "it was written for a different dataset or preference file"));
+            return Err(ckpt_err(
+                path,
+                "it was written for a different dataset or preference file",
+            ));
         }
-        let mut saved: LearnerConfig = toml::from_str(&file.config).map_err(|e| ckpt_err(path, format!("config: {e}")))?;
+        let mut saved: LearnerConfig =
+            toml::from_str(&file.config).map_err(|e| ckpt_err(path, format!("config: {e}")))?;
         saved.mcp.steps = cfg.mcp.steps;
         if saved != cfg {
-            return Err(ckpt_err(path, "it was written with a different config; resume with the run's own config"));
+            return Err(ckpt_err(
+                path,
+                "it was written with a different config; resume with the run's own config",
+            ));
         }
         let mut mcp = Mcp::new(cfg, data, hat, device.clone())?;
         let inner = device.clone().inner();
-        let models = Models { reward: mcp.models.reward.clone(), dynamics: mcp.models.dynamics.clone() };
+        let models = Models {
+            reward: mcp.models.reward.clone(),
+            dynamics: mcp.models.dynamics.clone(),
+        };
         mcp.models = load_module(models, &file.models, "models")?;
         mcp.frozen = mcp.models.clone().no_grad();
         mcp.model_optim = load_optim(mcp.model_optim, &file.model_optim, path)?;
         mcp.policy = load_module(mcp.policy.clone(), &file.policy, "policy")?;
-        mcp.policy_old = load_module(mcp.policy_old.clone().fork(&inner), &file.policy_old, "policy_old")?;
+        mcp.policy_old = load_module(
+            mcp.policy_old.clone().fork(&inner),
+            &file.policy_old,
+            "policy_old",
+        )?;
         mcp.policy_optim = load_optim(mcp.policy_optim, &file.policy_optim, path)?;
         match (mcp.critic.take(), file.critic) {
             (Some(c), Some((q, target, optim))) => {
@@ -184,7 +282,12 @@ impl Mcp {
                 });
             }
             (None, None) => {}
-            _ => return Err(ckpt_err(path, "critic state does not match planner setting")),
+            _ => {
+                return Err(ckpt_err(
+                    path,
+                    "critic state does not match planner setting",
+                ));
+            }
         }
         let mut rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(file.rng_seed);
         rng.set_stream(file.rng_stream);

@@ -6,7 +6,7 @@ use crate::nets::Activation;
 use serde::{Deserialize, Serialize};
 
 /// Everything a learner run needs to be reproduced.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
     /// Seeds every random draw of the run (initialisation, batches, noise).
@@ -17,12 +17,6 @@ pub struct LearnerConfig {
     pub dynamics: DynamicsConfig,
     /// Steps 3(a)–(b): the MCP loop.
     pub mcp: McpConfig,
-}
-
-impl Default for LearnerConfig {
-    fn default() -> Self {
-        Self { seed: 0, reward: RewardConfig::default(), dynamics: DynamicsConfig::default(), mcp: McpConfig::default() }
-    }
 }
 
 /// Step 1 — Bradley–Terry reward ensemble (paper Table 5).
@@ -42,7 +36,15 @@ pub struct RewardConfig {
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        Self { members: 3, hidden: vec![128; 3], activation: Activation::Relu, lr: 1e-3, batch: 512, epochs: 300, holdout_frac: 0.1 }
+        Self {
+            members: 3,
+            hidden: vec![128; 3],
+            activation: Activation::Relu,
+            lr: 1e-3,
+            batch: 512,
+            epochs: 300,
+            holdout_frac: 0.1,
+        }
     }
 }
 
@@ -254,10 +256,16 @@ impl LearnerConfig {
 
     /// Apply a TOML document (fields it names replace the current values) and then dotted
     /// `key=value` overrides, then validate.
-    pub fn apply(self, toml_text: Option<&str>, overrides: &[String]) -> Result<Self, LearnerError> {
-        let mut tree = toml::Value::try_from(&self).map_err(|e| LearnerError::Config(e.to_string()))?;
+    pub fn apply(
+        self,
+        toml_text: Option<&str>,
+        overrides: &[String],
+    ) -> Result<Self, LearnerError> {
+        let mut tree =
+            toml::Value::try_from(&self).map_err(|e| LearnerError::Config(e.to_string()))?;
         if let Some(text) = toml_text {
-            let doc: toml::Value = toml::from_str(text).map_err(|e| LearnerError::Config(e.to_string()))?;
+            let doc: toml::Value =
+                toml::from_str(text).map_err(|e| LearnerError::Config(e.to_string()))?;
             merge(&mut tree, doc);
         }
         for o in overrides {
@@ -266,7 +274,9 @@ impl LearnerConfig {
                 .ok_or_else(|| LearnerError::Config(format!("override `{o}` is not key=value")))?;
             set_path(&mut tree, key.trim(), parse_value(value.trim()))?;
         }
-        let cfg: Self = tree.try_into().map_err(|e: toml::de::Error| LearnerError::Config(e.to_string()))?;
+        let cfg: Self = tree
+            .try_into()
+            .map_err(|e: toml::de::Error| LearnerError::Config(e.to_string()))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -284,26 +294,50 @@ impl LearnerConfig {
             return bad("reward: members, batch and hidden must be non-empty".into());
         }
         if !(0.0..0.9).contains(&r.holdout_frac) {
-            return bad(format!("reward.holdout_frac = {} must be in [0, 0.9)", r.holdout_frac));
+            return bad(format!(
+                "reward.holdout_frac = {} must be in [0, 0.9)",
+                r.holdout_frac
+            ));
         }
         if d.elites == 0 || d.elites > d.members {
-            return bad(format!("dynamics.elites = {} must be in 1..={}", d.elites, d.members));
+            return bad(format!(
+                "dynamics.elites = {} must be in 1..={}",
+                d.elites, d.members
+            ));
         }
         if d.hidden.is_empty() || d.batch == 0 || d.max_epochs == 0 {
             return bad("dynamics: hidden, batch and max_epochs must be non-zero".into());
         }
-        if m.rollout_len == 0 || m.sub_len == 0 || m.batch == 0 || m.e1_batch == 0 || m.segment_len == 0 {
-            return bad("mcp: rollout_len, sub_len, batch, e1_batch, segment_len must be ≥ 1".into());
+        if m.rollout_len == 0
+            || m.sub_len == 0
+            || m.batch == 0
+            || m.e1_batch == 0
+            || m.segment_len == 0
+        {
+            return bad(
+                "mcp: rollout_len, sub_len, batch, e1_batch, segment_len must be ≥ 1".into(),
+            );
         }
         if m.model_update_period == 0 || m.kl_refresh == 0 {
             return bad("mcp: model_update_period and kl_refresh must be ≥ 1".into());
         }
-        for (name, v) in [("lambda1", m.lambda1), ("lambda2", m.lambda2), ("lambda_b", m.lambda_b), ("kl_coef", m.kl_coef)] {
+        for (name, v) in [
+            ("lambda1", m.lambda1),
+            ("lambda2", m.lambda2),
+            ("lambda_b", m.lambda_b),
+            ("kl_coef", m.kl_coef),
+        ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(format!("mcp.{name} = {v} must be finite and ≥ 0"));
             }
         }
-        for (name, v) in [("reward.lr", r.lr), ("dynamics.lr", d.lr), ("mcp.model_lr", m.model_lr), ("mcp.policy_lr", m.policy_lr), ("mcp.critic_lr", m.critic_lr)] {
+        for (name, v) in [
+            ("reward.lr", r.lr),
+            ("dynamics.lr", d.lr),
+            ("mcp.model_lr", m.model_lr),
+            ("mcp.policy_lr", m.policy_lr),
+            ("mcp.critic_lr", m.critic_lr),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return bad(format!("{name} = {v} must be finite and > 0"));
             }
@@ -346,15 +380,22 @@ fn set_path(tree: &mut toml::Value, key: &str, value: toml::Value) -> Result<(),
     let mut node = tree;
     let parts: Vec<&str> = key.split('.').collect();
     for (i, part) in parts.iter().enumerate() {
-        let table = node
-            .as_table_mut()
-            .ok_or_else(|| LearnerError::Config(format!("override `{key}`: `{}` is not a section", parts[..i].join("."))))?;
+        let table = node.as_table_mut().ok_or_else(|| {
+            LearnerError::Config(format!(
+                "override `{key}`: `{}` is not a section",
+                parts[..i].join(".")
+            ))
+        })?;
         if !table.contains_key(*part) {
             let known: Vec<&String> = table.keys().collect();
-            return Err(LearnerError::Config(format!("override `{key}`: unknown field `{part}` (known: {known:?})")));
+            return Err(LearnerError::Config(format!(
+                "override `{key}`: unknown field `{part}` (known: {known:?})"
+            )));
         }
         if i + 1 == parts.len() {
-            let slot = table.get_mut(*part).ok_or_else(|| LearnerError::Config(key.to_string()))?;
+            let slot = table
+                .get_mut(*part)
+                .ok_or_else(|| LearnerError::Config(key.to_string()))?;
             // `lambda1=1` parses as an integer; keep floats floats.
             *slot = match (&*slot, value) {
                 (toml::Value::Float(_), toml::Value::Integer(n)) => toml::Value::Float(n as f64),
@@ -362,7 +403,9 @@ fn set_path(tree: &mut toml::Value, key: &str, value: toml::Value) -> Result<(),
             };
             return Ok(());
         }
-        node = table.get_mut(*part).ok_or_else(|| LearnerError::Config(key.to_string()))?;
+        node = table
+            .get_mut(*part)
+            .ok_or_else(|| LearnerError::Config(key.to_string()))?;
     }
     Ok(())
 }

@@ -52,14 +52,23 @@ impl Mcp {
         let starts = sample_from(&self.sub_starts, b, &mut self.rng);
         let window = TrainData::expand_windows(&starts, h);
         let sa_sub = tensor2(self.data.gather_sa(&window), b * h, d + a, &dev);
-        let r_sub = r.mean_reward(sa_sub).reshape([b, h]).sum_dim(1).reshape([b]);
+        let r_sub = r
+            .mean_reward(sa_sub)
+            .reshape([b, h])
+            .sum_dim(1)
+            .reshape([b]);
 
         // (iii) τ_eval: π_t (no parameter gradient) rolled out for l steps under P.
         let pi = self.policy.clone().no_grad();
         let mut s = tensor2(self.data.gather_obs(&starts), b, d, &dev);
         let mut r_eval = Tensor::<1>::zeros([b], &dev);
         for k in 0..l {
-            let act = pi.sample(s.clone(), tensor2(normals(b * a, &mut self.rng), b, a, &dev)).action;
+            let act = pi
+                .sample(
+                    s.clone(),
+                    tensor2(normals(b * a, &mut self.rng), b, a, &dev),
+                )
+                .action;
             r_eval = r_eval + reward_of(r, s.clone(), act.clone());
             if k + 1 < l {
                 let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &dev);
@@ -70,21 +79,50 @@ impl Mcp {
 
         // E1 = mean_n |(R_r(σ1) − R_r(σ0)) − (R_r̂(σ1) − R_r̂(σ0))|.
         let (seg0, seg1) = match m.e1_pairs {
-            E1Pairs::Random => (sample_from(&self.seg_starts, m.e1_batch, &mut self.rng), sample_from(&self.seg_starts, m.e1_batch, &mut self.rng)),
+            E1Pairs::Random => (
+                sample_from(&self.seg_starts, m.e1_batch, &mut self.rng),
+                sample_from(&self.seg_starts, m.e1_batch, &mut self.rng),
+            ),
             E1Pairs::Labelled => {
                 let all: Vec<usize> = (0..self.data.pref_labels.len()).collect();
                 let pick = sample_from(&all, m.e1_batch, &mut self.rng);
-                (pick.iter().map(|&k| self.data.pref_idx0[k]).collect(), pick.iter().map(|&k| self.data.pref_idx1[k]).collect())
+                (
+                    pick.iter().map(|&k| self.data.pref_idx0[k]).collect(),
+                    pick.iter().map(|&k| self.data.pref_idx1[k]).collect(),
+                )
             }
         };
         let len = m.segment_len;
         let n = seg0.len();
-        let rows: Vec<usize> = TrainData::expand_windows(&seg0, len).into_iter().chain(TrainData::expand_windows(&seg1, len)).collect();
-        let seg_r = r.mean_reward(tensor2(self.data.gather_sa(&rows), 2 * n * len, d + a, &dev)).reshape([2, n, len]).sum_dim(2).reshape([2, n]);
-        let diff = seg_r.clone().slice([1..2, 0..n]).reshape([n]) - seg_r.slice([0..1, 0..n]).reshape([n]);
-        let seg_hat = |st: &[usize]| -> Vec<f32> { st.iter().map(|&i| self.reward_hat_table[i..i + len].iter().sum::<f32>()).collect() };
-        let hat_diff: Vec<f32> = seg_hat(&seg1).iter().zip(seg_hat(&seg0)).map(|(x, y)| x - y).collect();
-        let e1 = (diff - Tensor::<1>::from_floats(hat_diff.as_slice(), &dev)).abs().mean();
+        let rows: Vec<usize> = TrainData::expand_windows(&seg0, len)
+            .into_iter()
+            .chain(TrainData::expand_windows(&seg1, len))
+            .collect();
+        let seg_r = r
+            .mean_reward(tensor2(
+                self.data.gather_sa(&rows),
+                2 * n * len,
+                d + a,
+                &dev,
+            ))
+            .reshape([2, n, len])
+            .sum_dim(2)
+            .reshape([2, n]);
+        let diff =
+            seg_r.clone().slice([1..2, 0..n]).reshape([n]) - seg_r.slice([0..1, 0..n]).reshape([n]);
+        let seg_hat = |st: &[usize]| -> Vec<f32> {
+            st.iter()
+                .map(|&i| self.reward_hat_table[i..i + len].iter().sum::<f32>())
+                .collect()
+        };
+        let hat_diff: Vec<f32> = seg_hat(&seg1)
+            .iter()
+            .zip(seg_hat(&seg0))
+            .map(|(x, y)| x - y)
+            .collect();
+        let e1 = (diff - Tensor::<1>::from_floats(hat_diff.as_slice(), &dev))
+            .abs()
+            .mean();
 
         // E2 = mean over dataset (s, a) of the divergence between P(·|s,a) and P̂(·|s,a).
         let all: Vec<usize> = (0..self.data.n).collect();
@@ -96,12 +134,23 @@ impl Mcp {
         let e2 = match m.e2 {
             E2Kind::Kl => {
                 // KL(N(μ, e^lv) ‖ N(μ̂, e^lv̂)) per dim, summed over dims.
-                let kl = (lv_hat.clone() - lv.clone() + (lv.exp() + (mu - mu_hat).powi_scalar(2)) / lv_hat.exp()).sub_scalar(1.0).mul_scalar(0.5);
+                let kl = (lv_hat.clone() - lv.clone()
+                    + (lv.exp() + (mu - mu_hat).powi_scalar(2)) / lv_hat.exp())
+                .sub_scalar(1.0)
+                .mul_scalar(0.5);
                 kl.sum_dim(2).mean()
             }
             E2Kind::AbsLoglik => {
-                let y = Tensor::<3>::from_data(burn::tensor::TensorData::new(self.data.gather_delta_target(&idx), [1, b, d]), &dev);
-                let ll = |mu: Tensor<3>, lv: Tensor<3>| ((y.clone() - mu).powi_scalar(2) / lv.clone().exp() + lv).add_scalar(LN_2PI).mul_scalar(-0.5).sum_dim(2);
+                let y = Tensor::<3>::from_data(
+                    burn::tensor::TensorData::new(self.data.gather_delta_target(&idx), [1, b, d]),
+                    &dev,
+                );
+                let ll = |mu: Tensor<3>, lv: Tensor<3>| {
+                    ((y.clone() - mu).powi_scalar(2) / lv.clone().exp() + lv)
+                        .add_scalar(LN_2PI)
+                        .mul_scalar(-0.5)
+                        .sum_dim(2)
+                };
                 (ll(mu, lv) - ll(mu_hat, lv_hat)).abs().mean()
             }
         };
@@ -109,14 +158,22 @@ impl Mcp {
         // (iv) loss = mean R_eval − mean R_sub + λ1·E1 + λ2·E2, one Adam step on (r, P).
         let r_eval_mean = r_eval.mean();
         let r_sub_mean = r_sub.mean();
-        let mut loss = r_eval_mean.clone() + e1.clone().mul_scalar(m.lambda1) + e2.clone().mul_scalar(m.lambda2);
+        let mut loss = r_eval_mean.clone()
+            + e1.clone().mul_scalar(m.lambda1)
+            + e2.clone().mul_scalar(m.lambda2);
         if m.relative {
             loss = loss - r_sub_mean.clone();
         }
         let step = self.step;
         let mut out = BTreeMap::new();
-        out.insert("model_loss".into(), finite(step, "model_loss", scalar(loss.clone()))?);
-        out.insert("r_eval".into(), finite(step, "r_eval", scalar(r_eval_mean))?);
+        out.insert(
+            "model_loss".into(),
+            finite(step, "model_loss", scalar(loss.clone()))?,
+        );
+        out.insert(
+            "r_eval".into(),
+            finite(step, "r_eval", scalar(r_eval_mean))?,
+        );
         out.insert("r_sub".into(), finite(step, "r_sub", scalar(r_sub_mean))?);
         out.insert("e1".into(), finite(step, "e1", scalar(e1))?);
         out.insert("e2".into(), finite(step, "e2", scalar(e2))?);

@@ -48,15 +48,24 @@ impl TrainData {
         let n = data.len();
         let (d, a) = (data.obs_dim(), data.act_dim());
         if n == 0 {
-            return Err(LearnerError::Data(format!("{} has no transitions", data.path.display())));
+            return Err(LearnerError::Data(format!(
+                "{} has no transitions",
+                data.path.display()
+            )));
         }
         if prefs.is_empty() {
-            return Err(LearnerError::Data("the preference file has no pairs".into()));
+            return Err(LearnerError::Data(
+                "the preference file has no pairs".into(),
+            ));
         }
         let raw_obs: Vec<f32> = data.observations.iter().copied().collect();
         let raw_next: Vec<f32> = data.next_observations.iter().copied().collect();
         let (mean, std) = column_stats(&raw_obs, d, STD_FLOOR);
-        let norm = |v: &[f32]| -> Vec<f32> { v.chunks(d).flat_map(|r| r.iter().zip(&mean).zip(&std).map(|((x, m), s)| (x - m) / s)).collect() };
+        let norm = |v: &[f32]| -> Vec<f32> {
+            v.chunks(d)
+                .flat_map(|r| r.iter().zip(&mean).zip(&std).map(|((x, m), s)| (x - m) / s))
+                .collect()
+        };
         let obs = norm(&raw_obs);
         let next_obs = norm(&raw_next);
         let delta: Vec<f32> = next_obs.iter().zip(&obs).map(|(a, b)| a - b).collect();
@@ -131,7 +140,11 @@ impl TrainData {
 
     /// All `i` with `i..i+len` inside one episode.
     pub fn window_starts(&self, len: usize) -> Vec<usize> {
-        self.episodes.iter().filter(|e| e.len() >= len).flat_map(|e| e.start..=e.end - len).collect()
+        self.episodes
+            .iter()
+            .filter(|e| e.len() >= len)
+            .flat_map(|e| e.start..=e.end - len)
+            .collect()
     }
 
     /// The indices `i, i+1, …, i+len−1` of each start, flattened.
@@ -170,7 +183,9 @@ pub fn column_stats(v: &[f32], width: usize, floor: f32) -> (Vec<f32>, Vec<f32>)
 
 /// `k` draws from `pool` with replacement.
 pub fn sample_from(pool: &[usize], k: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
-    (0..k).map(|_| pool[rng.random_range(0..pool.len())]).collect()
+    (0..k)
+        .map(|_| pool[rng.random_range(0..pool.len())])
+        .collect()
 }
 
 /// `k` standard normal draws (Box–Muller on our own stream, so a seed fixes the noise).

@@ -3,11 +3,17 @@
 use burn::tensor::Device;
 
 #[cfg(not(any(feature = "flex", feature = "ndarray")))]
-compile_error!("mcp-learner needs a burn backend: enable the `flex` (default) or `ndarray` feature");
+compile_error!(
+    "mcp-learner needs a burn backend: enable the `flex` (default) or `ndarray` feature"
+);
 
 /// Name of the enabled backend, for reports.
 pub fn backend_name() -> &'static str {
-    if cfg!(feature = "flex") { "flex" } else { "ndarray" }
+    if cfg!(feature = "flex") {
+        "flex"
+    } else {
+        "ndarray"
+    }
 }
 
 /// The inference device (no autodiff).

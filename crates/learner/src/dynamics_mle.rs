@@ -39,10 +39,20 @@ pub fn dynamics_mle(
 ) -> Result<(DynamicsEnsemble, DynamicsReport)> {
     let t0 = Instant::now();
     let order = permutation(data.n, rng);
-    let n_hold = ((data.n as f64 * cfg.holdout_frac) as usize).min(cfg.holdout_max).min(data.n / 2);
+    let n_hold = ((data.n as f64 * cfg.holdout_frac) as usize)
+        .min(cfg.holdout_max)
+        .min(data.n / 2);
     let (hold, train) = order.split_at(n_hold);
     let e = cfg.members;
-    let mut model = DynamicsEnsemble::new(e, data.obs_dim, data.act_dim, &cfg.hidden, cfg.activation, rng, device);
+    let mut model = DynamicsEnsemble::new(
+        e,
+        data.obs_dim,
+        data.act_dim,
+        &cfg.hidden,
+        cfg.activation,
+        rng,
+        device,
+    );
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let batches = train.len() / cfg.batch.min(train.len()).max(1);
     let batch = cfg.batch.min(train.len());
@@ -56,9 +66,18 @@ pub fn dynamics_mle(
         let perms: Vec<Vec<usize>> = (0..e).map(|_| permutation(train.len(), rng)).collect();
         let mut last = f64::NAN;
         for b in 0..batches {
-            let idx: Vec<usize> = perms.iter().flat_map(|p| p[b * batch..(b + 1) * batch].iter().map(|&k| train[k])).collect();
-            let x = Tensor::<3>::from_data(TensorData::new(data.gather_sa(&idx), [e, batch, data.sa_dim()]), device);
-            let y = Tensor::<3>::from_data(TensorData::new(data.gather_delta_target(&idx), [e, batch, data.obs_dim]), device);
+            let idx: Vec<usize> = perms
+                .iter()
+                .flat_map(|p| p[b * batch..(b + 1) * batch].iter().map(|&k| train[k]))
+                .collect();
+            let x = Tensor::<3>::from_data(
+                TensorData::new(data.gather_sa(&idx), [e, batch, data.sa_dim()]),
+                device,
+            );
+            let y = Tensor::<3>::from_data(
+                TensorData::new(data.gather_delta_target(&idx), [e, batch, data.obs_dim]),
+                device,
+            );
             let (mean, logvar) = model.forward(x);
             let nll = ((mean - y).powi_scalar(2) * logvar.clone().neg().exp() + logvar).mean();
             let loss = nll + model.bound_penalty();
@@ -67,21 +86,36 @@ pub fn dynamics_mle(
             model = optim.step(cfg.lr, model, grads);
             step += 1;
             if b % 64 == 0 {
-                progress.update("dynamics", step, total, &format!("epoch {} nll {last:.3}", epochs + 1));
+                progress.update(
+                    "dynamics",
+                    step,
+                    total,
+                    &format!("epoch {} nll {last:.3}", epochs + 1),
+                );
             }
         }
         epochs += 1;
         mse = holdout_mse(&model.valid(), data, hold);
         let mut improved = false;
         for (m, &v) in mse.iter().enumerate() {
-            if (best[m] - v) / best[m].abs().max(1e-12) > cfg.min_improvement || best[m].is_infinite() {
+            if (best[m] - v) / best[m].abs().max(1e-12) > cfg.min_improvement
+                || best[m].is_infinite()
+            {
                 best[m] = v;
                 improved = true;
             }
         }
         stale = if improved { 0 } else { stale + 1 };
         tracing::debug!(epoch = epochs, nll = last, ?mse, "dynamics epoch");
-        progress.update("dynamics", step, total, &format!("epoch {epochs} nll {last:.3} holdout mse {:.4}", mean_of(&mse)));
+        progress.update(
+            "dynamics",
+            step,
+            total,
+            &format!(
+                "epoch {epochs} nll {last:.3} holdout mse {:.4}",
+                mean_of(&mse)
+            ),
+        );
         if stale >= cfg.patience {
             break;
         }
@@ -115,10 +149,21 @@ pub fn holdout_mse(model: &DynamicsEnsemble, data: &TrainData, idx: &[usize]) ->
     let e = model.max_logvar.val().dims()[0];
     let mut sums = vec![0f64; e];
     for c in idx.chunks(4096) {
-        let x = Tensor::<2>::from_data(TensorData::new(data.gather_sa(c), [c.len(), data.sa_dim()]), &device);
-        let y = Tensor::<2>::from_data(TensorData::new(data.gather_delta_target(c), [c.len(), data.obs_dim]), &device);
+        let x = Tensor::<2>::from_data(
+            TensorData::new(data.gather_sa(c), [c.len(), data.sa_dim()]),
+            &device,
+        );
+        let y = Tensor::<2>::from_data(
+            TensorData::new(data.gather_delta_target(c), [c.len(), data.obs_dim]),
+            &device,
+        );
         let (mean, _) = model.forward(x.unsqueeze_dim(0));
-        let se = to_vec((mean - y.unsqueeze_dim(0)).powi_scalar(2).sum_dim(2).sum_dim(1));
+        let se = to_vec(
+            (mean - y.unsqueeze_dim(0))
+                .powi_scalar(2)
+                .sum_dim(2)
+                .sum_dim(1),
+        );
         for (m, v) in se.iter().enumerate() {
             sums[m] += f64::from(*v);
         }

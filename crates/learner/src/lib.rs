@@ -10,6 +10,7 @@
 //! [`snapshot`] turns the policy into a wire snapshot and back. Algorithm code does no
 //! networking and no file I/O beyond checkpoints.
 
+pub mod bc;
 pub mod checkpoint;
 pub mod config;
 pub mod conservative_update;

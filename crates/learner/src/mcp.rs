@@ -22,7 +22,7 @@ use std::path::Path;
 
 /// Random streams of one seed: each phase draws from its own, so caching the pretrained
 /// models or resuming the loop cannot shift another phase's draws.
-pub(crate) fn stream(seed: u64, stream: u64) -> ChaCha8Rng {
+pub fn stream(seed: u64, stream: u64) -> ChaCha8Rng {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(stream);
     rng
@@ -38,10 +38,32 @@ pub struct Pretrained {
 }
 
 /// Steps 1–2: r̂ and P̂ (elites only). `device` is the autodiff training device.
-pub fn pretrain(cfg: &LearnerConfig, data: &TrainData, device: &Device, progress: &mut dyn Progress) -> Result<Pretrained> {
-    let (reward, reward_report) = reward_mle(&cfg.reward, data, &mut stream(cfg.seed, 1), device, progress)?;
-    let (dynamics, dynamics_report) = dynamics_mle(&cfg.dynamics, data, &mut stream(cfg.seed, 2), device, progress)?;
-    Ok(Pretrained { reward_hat: reward.valid(), dynamics_hat: dynamics.valid(), reward_report, dynamics_report })
+pub fn pretrain(
+    cfg: &LearnerConfig,
+    data: &TrainData,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<Pretrained> {
+    let (reward, reward_report) = reward_mle(
+        &cfg.reward,
+        data,
+        &mut stream(cfg.seed, 1),
+        device,
+        progress,
+    )?;
+    let (dynamics, dynamics_report) = dynamics_mle(
+        &cfg.dynamics,
+        data,
+        &mut stream(cfg.seed, 2),
+        device,
+        progress,
+    )?;
+    Ok(Pretrained {
+        reward_hat: reward.valid(),
+        dynamics_hat: dynamics.valid(),
+        reward_report,
+        dynamics_report,
+    })
 }
 
 /// Learned critic for `planner = "value"`.
@@ -53,7 +75,9 @@ pub(crate) struct Critic {
 
 impl std::fmt::Debug for Critic {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Critic").field("q", &self.q).finish_non_exhaustive()
+        f.debug_struct("Critic")
+            .field("q", &self.q)
+            .finish_non_exhaustive()
     }
 }
 
@@ -91,7 +115,10 @@ pub struct Mcp {
 
 impl std::fmt::Debug for Mcp {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Mcp").field("step", &self.step).field("cfg", &self.cfg).finish_non_exhaustive()
+        f.debug_struct("Mcp")
+            .field("step", &self.step)
+            .field("cfg", &self.cfg)
+            .finish_non_exhaustive()
     }
 }
 
@@ -102,24 +129,55 @@ fn adam(eps: f64) -> ModuleOptimizer {
 impl Mcp {
     /// Start step 3 from the pretrained models. Algorithm 2 line 1 asks for a uniform initial
     /// policy; a freshly initialised tanh-Gaussian with near-zero mean is close to that.
-    pub fn new(cfg: LearnerConfig, data: TrainData, hat: Pretrained, device: Device) -> Result<Self> {
+    pub fn new(
+        cfg: LearnerConfig,
+        data: TrainData,
+        hat: Pretrained,
+        device: Device,
+    ) -> Result<Self> {
         cfg.validate()?;
         let m = &cfg.mcp;
         let mut init_rng = stream(cfg.seed, 3);
         let models = Models {
-            reward: RewardEnsemble { net: hat.reward_hat.net.clone() }.fork(&device),
+            reward: RewardEnsemble {
+                net: hat.reward_hat.net.clone(),
+            }
+            .fork(&device),
             dynamics: hat.dynamics_hat.clone().fork(&device),
         }
         .train();
-        let policy = Policy::new(data.obs_dim, data.act_dim, &m.policy_hidden, m.policy_activation, (m.log_std_min, m.log_std_max), &mut init_rng, &device);
+        let policy = Policy::new(
+            data.obs_dim,
+            data.act_dim,
+            &m.policy_hidden,
+            m.policy_activation,
+            (m.log_std_min, m.log_std_max),
+            &mut init_rng,
+            &device,
+        );
         let critic = (m.planner == Planner::Value).then(|| {
-            let q = EnsMlp::new(1, data.sa_dim(), &m.critic_hidden, 1, m.policy_activation, &mut init_rng, &device);
-            Critic { target: q.valid(), q, optim: adam(m.adam_eps) }
+            let q = EnsMlp::new(
+                1,
+                data.sa_dim(),
+                &m.critic_hidden,
+                1,
+                m.policy_activation,
+                &mut init_rng,
+                &device,
+            );
+            Critic {
+                target: q.valid(),
+                q,
+                optim: adam(m.adam_eps),
+            }
         });
         let sub_starts = data.window_starts(m.sub_len);
         let seg_starts = data.window_starts(m.segment_len);
         if sub_starts.is_empty() || seg_starts.is_empty() {
-            return Err(LearnerError::Data(format!("no episode is as long as h = {} and the segment length {}", m.sub_len, m.segment_len)));
+            return Err(LearnerError::Data(format!(
+                "no episode is as long as h = {} and the segment length {}",
+                m.sub_len, m.segment_len
+            )));
         }
         let reward_hat_table = reward_table(&hat.reward_hat, &data);
         Ok(Self {
@@ -166,7 +224,7 @@ impl Mcp {
     /// One iteration t of Algorithm 2 step 4: (a) every `model_update_period` steps, then (b).
     pub fn train_step(&mut self) -> Result<StepMetrics> {
         let mut values = BTreeMap::new();
-        if self.step % self.cfg.mcp.model_update_period == 0 {
+        if self.step.is_multiple_of(self.cfg.mcp.model_update_period) {
             values.extend(self.conservative_model_update()?);
             self.frozen = self.models.clone().no_grad();
         }
@@ -175,7 +233,10 @@ impl Mcp {
         }
         values.extend(self.policy_update()?);
         self.step += 1;
-        Ok(StepMetrics { step: self.step, values })
+        Ok(StepMetrics {
+            step: self.step,
+            values,
+        })
     }
 
     /// β_KL at the current step.
@@ -183,27 +244,38 @@ impl Mcp {
         let m = &self.cfg.mcp;
         match m.kl_decay {
             crate::config::KlDecay::Constant => m.kl_coef,
-            crate::config::KlDecay::Linear => m.kl_coef * (1.0 - self.step as f64 / m.steps.max(1) as f64).max(0.0),
+            crate::config::KlDecay::Linear => {
+                m.kl_coef * (1.0 - self.step as f64 / m.steps.max(1) as f64).max(0.0)
+            }
         }
     }
 }
 
 /// A module's weights as burnpack bytes.
 pub fn module_bytes<M: Module>(m: &M) -> Result<Vec<u8>> {
-    m.clone().into_record().into_bytes().map(|b| b.to_vec()).map_err(|e| LearnerError::Snapshot(e.to_string()))
+    m.clone()
+        .into_record()
+        .into_bytes()
+        .map(|b| b.to_vec())
+        .map_err(|e| LearnerError::Snapshot(e.to_string()))
 }
 
 /// Load burnpack bytes into a module of the same structure.
 pub fn load_module<M: Module>(template: M, bytes: &[u8], what: &str) -> Result<M> {
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
         .map_err(|e| LearnerError::Snapshot(format!("{what}: {e}")))?;
-    template.try_load_record(record).map_err(|e| LearnerError::Snapshot(format!("{what}: {e}")))
+    template
+        .try_load_record(record)
+        .map_err(|e| LearnerError::Snapshot(format!("{what}: {e}")))
 }
 
 /// Write `bytes` to `path` atomically (temporary file + rename), so a crash mid-write leaves
 /// the previous file intact.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let io = |source| LearnerError::Io { path: path.display().to_string(), source };
+    let io = |source| LearnerError::Io {
+        path: path.display().to_string(),
+        source,
+    };
     let tmp = path.with_extension("tmp");
     {
         use std::io::Write;

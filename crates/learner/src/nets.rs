@@ -34,14 +34,27 @@ pub struct EnsLinear {
 }
 
 impl EnsLinear {
-    pub fn new(members: usize, d_in: usize, d_out: usize, rng: &mut ChaCha8Rng, device: &Device) -> Self {
+    pub fn new(
+        members: usize,
+        d_in: usize,
+        d_out: usize,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Self {
         let bound = 1.0 / (d_in as f32).sqrt();
-        let mut uniform = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
+        let mut uniform =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
         let w = uniform(members * d_in * d_out);
         let b = uniform(members * d_out);
         Self {
-            weight: param(Tensor::from_data(TensorData::new(w, [members, d_in, d_out]), device), rng),
-            bias: param(Tensor::from_data(TensorData::new(b, [members, 1, d_out]), device), rng),
+            weight: param(
+                Tensor::from_data(TensorData::new(w, [members, d_in, d_out]), device),
+                rng,
+            ),
+            bias: param(
+                Tensor::from_data(TensorData::new(b, [members, 1, d_out]), device),
+                rng,
+            ),
         }
     }
 
@@ -62,7 +75,11 @@ impl EnsLinear {
 /// gives byte-identical records (burn draws ids at random otherwise).
 pub fn param<const D: usize>(t: Tensor<D>, rng: &mut ChaCha8Rng) -> Param<Tensor<D>> {
     let id = ParamId::from(rng.random::<u64>());
-    let t = if t.device().is_autodiff() { t.require_grad() } else { t };
+    let t = if t.device().is_autodiff() {
+        t.require_grad()
+    } else {
+        t
+    };
     let mut p = Param::initialized(id, t);
     p = p.set_require_grad(true);
     p
@@ -89,7 +106,10 @@ impl EnsMlp {
         let mut dims = vec![d_in];
         dims.extend_from_slice(hidden);
         dims.push(d_out);
-        let layers = dims.windows(2).map(|w| EnsLinear::new(members, w[0], w[1], rng, device)).collect();
+        let layers = dims
+            .windows(2)
+            .map(|w| EnsLinear::new(members, w[0], w[1], rng, device))
+            .collect();
         Self { layers, activation }
     }
 
@@ -134,7 +154,9 @@ impl RewardEnsemble {
 
     /// Ensemble-mean reward of rows `sa [B, obs+act]` → `[B]`.
     pub fn mean_reward(&self, sa: Tensor<2>) -> Tensor<1> {
-        self.members_forward(sa.unsqueeze_dim(0)).mean_dim(0).squeeze_dim(0)
+        self.members_forward(sa.unsqueeze_dim(0))
+            .mean_dim(0)
+            .squeeze_dim(0)
     }
 }
 
@@ -149,9 +171,25 @@ pub struct DynamicsEnsemble {
 }
 
 impl DynamicsEnsemble {
-    pub fn new(members: usize, obs_dim: usize, act_dim: usize, hidden: &[usize], activation: Activation, rng: &mut ChaCha8Rng, device: &Device) -> Self {
+    pub fn new(
+        members: usize,
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: &[usize],
+        activation: Activation,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Self {
         Self {
-            net: EnsMlp::new(members, obs_dim + act_dim, hidden, 2 * obs_dim, activation, rng, device),
+            net: EnsMlp::new(
+                members,
+                obs_dim + act_dim,
+                hidden,
+                2 * obs_dim,
+                activation,
+                rng,
+                device,
+            ),
             max_logvar: param(Tensor::full([members, 1, obs_dim], 0.5, device), rng),
             min_logvar: param(Tensor::full([members, 1, obs_dim], -10.0, device), rng),
         }
@@ -206,8 +244,20 @@ pub struct Policy {
 }
 
 impl Policy {
-    pub fn new(obs_dim: usize, act_dim: usize, hidden: &[usize], activation: Activation, log_std: (f32, f32), rng: &mut ChaCha8Rng, device: &Device) -> Self {
-        Self { net: EnsMlp::new(1, obs_dim, hidden, 2 * act_dim, activation, rng, device), log_std_min: log_std.0, log_std_max: log_std.1 }
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: &[usize],
+        activation: Activation,
+        log_std: (f32, f32),
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Self {
+        Self {
+            net: EnsMlp::new(1, obs_dim, hidden, 2 * act_dim, activation, rng, device),
+            log_std_min: log_std.0,
+            log_std_max: log_std.1,
+        }
     }
 
     pub fn act_dim(&self) -> usize {
@@ -223,7 +273,9 @@ impl Policy {
         let raw = out.slice([0..b, a..2 * a]);
         // Smooth squash of the raw output into [log_std_min, log_std_max].
         let span = f64::from(self.log_std_max - self.log_std_min);
-        let log_std = (activation::tanh(raw).add_scalar(1.0)).mul_scalar(0.5 * span).add_scalar(f64::from(self.log_std_min));
+        let log_std = (activation::tanh(raw).add_scalar(1.0))
+            .mul_scalar(0.5 * span)
+            .add_scalar(f64::from(self.log_std_min));
         (mean, log_std)
     }
 
@@ -231,7 +283,12 @@ impl Policy {
     pub fn sample(&self, s: Tensor<2>, eps: Tensor<2>) -> PolicySample {
         let (mean, log_std) = self.forward(s);
         let u = mean.clone() + log_std.clone().exp() * eps;
-        PolicySample { action: activation::tanh(u.clone()), mean, log_std, u }
+        PolicySample {
+            action: activation::tanh(u.clone()),
+            mean,
+            log_std,
+            u,
+        }
     }
 }
 
@@ -248,20 +305,31 @@ impl PolicySample {
     /// log π(a|s) of the squashed Gaussian, summed over action dims → `[B]`.
     pub fn log_prob(&self) -> Tensor<1> {
         let z = (self.u.clone() - self.mean.clone()) / self.log_std.clone().exp();
-        let gauss = (z.powi_scalar(2).mul_scalar(-0.5) - self.log_std.clone()).sub_scalar(0.5 * (2.0 * std::f64::consts::PI).ln());
+        let gauss = (z.powi_scalar(2).mul_scalar(-0.5) - self.log_std.clone())
+            .sub_scalar(0.5 * (2.0 * std::f64::consts::PI).ln());
         // log(1 − tanh²u) = 2(log 2 − u − softplus(−2u)), numerically stable.
         let u = self.u.clone();
-        let correction = (u.clone().neg().add_scalar(std::f64::consts::LN_2) - activation::softplus(u.mul_scalar(-2.0), 1.0)).mul_scalar(2.0);
+        let correction = (u.clone().neg().add_scalar(std::f64::consts::LN_2)
+            - activation::softplus(u.mul_scalar(-2.0), 1.0))
+        .mul_scalar(2.0);
         (gauss - correction).sum_dim(1).squeeze_dim(1)
     }
 }
 
 /// KL(N(μ, σ) ‖ N(μ₀, σ₀)) of diagonal Gaussians, summed over the last dim → `[B]`.
 /// Equal to the KL of the tanh-squashed policies (KL is invariant under a bijection).
-pub fn gaussian_kl(mean: Tensor<2>, log_std: Tensor<2>, mean0: Tensor<2>, log_std0: Tensor<2>) -> Tensor<1> {
+pub fn gaussian_kl(
+    mean: Tensor<2>,
+    log_std: Tensor<2>,
+    mean0: Tensor<2>,
+    log_std0: Tensor<2>,
+) -> Tensor<1> {
     let var_ratio = (log_std.clone() - log_std0.clone()).mul_scalar(2.0).exp();
     let diff = (mean - mean0) / log_std0.clone().exp();
-    let kl = (log_std0 - log_std) + (var_ratio + diff.powi_scalar(2)).mul_scalar(0.5).sub_scalar(0.5);
+    let kl = (log_std0 - log_std)
+        + (var_ratio + diff.powi_scalar(2))
+            .mul_scalar(0.5)
+            .sub_scalar(0.5);
     kl.sum_dim(1).squeeze_dim(1)
 }
 
@@ -278,7 +346,10 @@ pub fn int_tensor(idx: &[usize], device: &Device) -> Tensor<1, Int> {
 
 /// Row-major f32 values of a tensor.
 pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("data converted to f32")
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("data converted to f32")
 }
 
 /// A scalar tensor's value.

@@ -23,13 +23,16 @@ impl Mcp {
         let (b, l) = (m.batch, m.rollout_len);
         let (d, a) = (self.data.obs_dim, self.data.act_dim);
         let dev = self.device.clone();
-        if self.step % m.kl_refresh == 0 {
+        if self.step.is_multiple_of(m.kl_refresh) {
             self.policy_old = self.policy.valid();
         }
         let idx = sample_from(&(0..self.data.n).collect::<Vec<_>>(), b, &mut self.rng);
         let s = tensor2(self.data.gather_obs(&idx), b, d, &dev);
         let a_data = tensor2(self.data.gather_act(&idx), b, a, &dev);
-        let first = self.policy.sample(s.clone(), tensor2(normals(b * a, &mut self.rng), b, a, &dev));
+        let first = self.policy.sample(
+            s.clone(),
+            tensor2(normals(b * a, &mut self.rng), b, a, &dev),
+        );
 
         let (objective, q_mean) = match (m.policy_grad, m.planner) {
             (PolicyGrad::Reparam, Planner::Model) => {
@@ -38,23 +41,41 @@ impl Mcp {
             }
             (PolicyGrad::Reparam, Planner::Value) => {
                 let critic = self.critic.as_ref().map(|c| c.q.clone().no_grad());
-                let q = critic.map(|c| c.forward(Tensor::cat(vec![s.clone(), first.action.clone()], 1).unsqueeze_dim(0)).reshape([b]));
+                let q = critic.map(|c| {
+                    c.forward(
+                        Tensor::cat(vec![s.clone(), first.action.clone()], 1).unsqueeze_dim(0),
+                    )
+                    .reshape([b])
+                });
                 normalised_ascent(q.unwrap_or_else(|| Tensor::zeros([b], &dev)))
             }
             (PolicyGrad::Reinforce, _) => self.reinforce_objective(s.clone(), l),
         };
 
         // λb·mean‖a' − a‖²: TD3-BC-style behaviour cloning towards the dataset action.
-        let bc = (first.action.clone() - a_data).powi_scalar(2).sum_dim(1).mean();
+        let bc = (first.action.clone() - a_data)
+            .powi_scalar(2)
+            .sum_dim(1)
+            .mean();
         // β_KL·KL(π ‖ π_old) of the pre-tanh Gaussians (equal to that of the squashed ones).
         let (mean_old, log_std_old) = self.policy_old.forward(s.inner());
-        let kl = gaussian_kl(first.mean.clone(), first.log_std.clone(), Tensor::from_inner(mean_old), Tensor::from_inner(log_std_old)).mean();
+        let kl = gaussian_kl(
+            first.mean.clone(),
+            first.log_std.clone(),
+            Tensor::from_inner(mean_old),
+            Tensor::from_inner(log_std_old),
+        )
+        .mean();
         let beta = self.kl_coef();
-        let loss = objective.clone() + bc.clone().mul_scalar(m.lambda_b) + kl.clone().mul_scalar(beta);
+        let loss =
+            objective.clone() + bc.clone().mul_scalar(m.lambda_b) + kl.clone().mul_scalar(beta);
 
         let step = self.step;
         let mut out = BTreeMap::new();
-        out.insert("policy_loss".into(), finite(step, "policy_loss", scalar(loss.clone()))?);
+        out.insert(
+            "policy_loss".into(),
+            finite(step, "policy_loss", scalar(loss.clone()))?,
+        );
         out.insert("q_model".into(), finite(step, "q_model", q_mean)?);
         out.insert("bc".into(), finite(step, "bc", scalar(bc))?);
         out.insert("kl".into(), finite(step, "kl", scalar(kl))?);
@@ -75,7 +96,10 @@ impl Mcp {
         let idx = sample_from(&(0..self.data.n).collect::<Vec<_>>(), b, &mut self.rng);
         let s = tensor2(self.data.gather_obs(&idx), b, d, &dev);
         let a_data = tensor2(self.data.gather_act(&idx), b, a, &dev);
-        let first = self.policy.sample(s.clone(), tensor2(normals(b * a, &mut self.rng), b, a, &dev));
+        let first = self.policy.sample(
+            s.clone(),
+            tensor2(normals(b * a, &mut self.rng), b, a, &dev),
+        );
         let q = scalar(self.model_return(s, first.action.clone(), l).mean());
         let bc = scalar((first.action - a_data).powi_scalar(2).sum_dim(1).mean());
         self.rng = saved;
@@ -95,7 +119,13 @@ impl Mcp {
             let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &dev);
             let noise = step_noise(&assign, d, &mut self.rng, &dev);
             s = model_step(p, &self.scale, s, act, &assign, Some(noise));
-            act = self.policy.sample(s.clone(), tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &dev)).action;
+            act = self
+                .policy
+                .sample(
+                    s.clone(),
+                    tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &dev),
+                )
+                .action;
             q = q + reward_of(r, s.clone(), act.clone());
         }
         q
@@ -114,7 +144,10 @@ impl Mcp {
         let mut s = s0.inner();
         let (mut states, mut us, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
         for k in 0..l {
-            let sample = pi.sample(s.clone(), tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &inner));
+            let sample = pi.sample(
+                s.clone(),
+                tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &inner),
+            );
             rewards.push(reward_of(&r, s.clone(), sample.action.clone()));
             states.push(s.clone());
             us.push(sample.u);
@@ -132,7 +165,12 @@ impl Mcp {
         let mut objective = Tensor::<1>::zeros([1], &dev);
         for k in 0..l {
             let (mean, log_std) = self.policy.forward(Tensor::from_inner(states[k].clone()));
-            let sample = PolicySample { action: Tensor::zeros([b, a_dim], &dev), mean, log_std, u: Tensor::from_inner(us[k].clone()) };
+            let sample = PolicySample {
+                action: Tensor::zeros([b, a_dim], &dev),
+                mean,
+                log_std,
+                u: Tensor::from_inner(us[k].clone()),
+            };
             let adv_k = Tensor::<1>::from_inner(adv.clone().slice([0..b, k..k + 1]).reshape([b]));
             objective = objective - (sample.log_prob() * adv_k).mean().div_scalar(l as f64);
         }
@@ -150,14 +188,32 @@ impl Mcp {
         let s = tensor2(self.data.gather_obs(&idx), b, d, &inner);
         let act = tensor2(self.data.gather_act(&idx), b, a, &inner);
         let s2 = tensor2(self.data.gather_next_obs(&idx), b, d, &inner);
-        let not_done: Vec<f32> = idx.iter().map(|&i| if self.data.terminal[i] { 0.0 } else { 1.0 }).collect();
+        let not_done: Vec<f32> = idx
+            .iter()
+            .map(|&i| if self.data.terminal[i] { 0.0 } else { 1.0 })
+            .collect();
         let not_done = Tensor::<1>::from_floats(not_done.as_slice(), &inner);
         let r = reward_of(&self.frozen.reward.valid(), s.clone(), act.clone());
-        let a2 = self.policy.valid().sample(s2.clone(), tensor2(normals(b * a, &mut self.rng), b, a, &inner)).action;
-        let Some(critic) = self.critic.as_mut() else { return Ok(BTreeMap::new()) };
-        let q_next = critic.target.forward(Tensor::cat(vec![s2, a2], 1).unsqueeze_dim(0)).reshape([b]);
+        let a2 = self
+            .policy
+            .valid()
+            .sample(
+                s2.clone(),
+                tensor2(normals(b * a, &mut self.rng), b, a, &inner),
+            )
+            .action;
+        let Some(critic) = self.critic.as_mut() else {
+            return Ok(BTreeMap::new());
+        };
+        let q_next = critic
+            .target
+            .forward(Tensor::cat(vec![s2, a2], 1).unsqueeze_dim(0))
+            .reshape([b]);
         let y = Tensor::<1>::from_inner(r + q_next.mul_scalar(m.gamma) * not_done);
-        let q = critic.q.forward(Tensor::from_inner(Tensor::cat(vec![s, act], 1)).unsqueeze_dim(0)).reshape([b]);
+        let q = critic
+            .q
+            .forward(Tensor::from_inner(Tensor::cat(vec![s, act], 1)).unsqueeze_dim(0))
+            .reshape([b]);
         let loss = (q - y).powi_scalar(2).mean();
         let value = finite(self.step, "critic_loss", scalar(loss.clone()))?;
         let grads = GradientsParams::from_grads(loss.backward(), &critic.q);
@@ -176,13 +232,18 @@ fn normalised_ascent(q: Tensor<1>) -> (Tensor<1>, f64) {
 
 /// target ← τ·online + (1 − τ)·target, layer by layer.
 fn soft_update(target: &EnsMlp, online: &EnsMlp, tau: f64) -> EnsMlp {
-    let mix = |t: Tensor<3>, o: Tensor<3>| Param::from_tensor(t.mul_scalar(1.0 - tau) + o.mul_scalar(tau));
+    let mix = |t: Tensor<3>, o: Tensor<3>| {
+        Param::from_tensor(t.mul_scalar(1.0 - tau) + o.mul_scalar(tau))
+    };
     EnsMlp {
         layers: target
             .layers
             .iter()
             .zip(&online.layers)
-            .map(|(t, o)| crate::nets::EnsLinear { weight: mix(t.weight.val(), o.weight.val()), bias: mix(t.bias.val(), o.bias.val()) })
+            .map(|(t, o)| crate::nets::EnsLinear {
+                weight: mix(t.weight.val(), o.weight.val()),
+                bias: mix(t.bias.val(), o.bias.val()),
+            })
             .collect(),
         activation: target.activation,
     }

@@ -41,7 +41,15 @@ pub fn reward_mle(
     let n_hold = ((pairs as f64 * cfg.holdout_frac).round() as usize).min(pairs.saturating_sub(1));
     let (hold, train) = order.split_at(n_hold);
     let mut model = RewardEnsemble {
-        net: EnsMlp::new(cfg.members, data.sa_dim(), &cfg.hidden, 1, cfg.activation, rng, device),
+        net: EnsMlp::new(
+            cfg.members,
+            data.sa_dim(),
+            &cfg.hidden,
+            1,
+            cfg.activation,
+            rng,
+            device,
+        ),
     };
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let batches_per_epoch = train.len().div_ceil(cfg.batch);
@@ -50,18 +58,28 @@ pub fn reward_mle(
     let mut step = 0u64;
     for epoch in 0..cfg.epochs {
         // Each member sees the training pairs in its own order.
-        let perms: Vec<Vec<usize>> = (0..cfg.members).map(|_| permutation(train.len(), rng)).collect();
+        let perms: Vec<Vec<usize>> = (0..cfg.members)
+            .map(|_| permutation(train.len(), rng))
+            .collect();
         for b in 0..batches_per_epoch {
             let lo = b * cfg.batch;
             let hi = (lo + cfg.batch).min(train.len());
-            let member_pairs: Vec<Vec<usize>> = perms.iter().map(|p| p[lo..hi].iter().map(|&k| train[k]).collect()).collect();
+            let member_pairs: Vec<Vec<usize>> = perms
+                .iter()
+                .map(|p| p[lo..hi].iter().map(|&k| train[k]).collect())
+                .collect();
             let loss = bt_loss(&model, data, &member_pairs, device);
             last_loss = finite(step, "reward_bt", scalar(loss.clone()))?;
             let grads = GradientsParams::from_grads(loss.backward(), &model);
             model = optim.step(cfg.lr, model, grads);
             step += 1;
         }
-        progress.update("reward", step, total, &format!("epoch {} bt_loss {last_loss:.4}", epoch + 1));
+        progress.update(
+            "reward",
+            step,
+            total,
+            &format!("epoch {} bt_loss {last_loss:.4}", epoch + 1),
+        );
     }
     progress.finish("reward");
     let inner = model.valid();
@@ -82,30 +100,52 @@ pub fn reward_mle(
 /// Rows of σ0 then σ1 of each pair, concatenated: `[pairs · 2 · L, obs+act]`.
 pub fn pair_rows(data: &TrainData, pairs: &[usize]) -> Vec<f32> {
     let l = data.segment_len;
-    let idx: Vec<usize> = pairs.iter().flat_map(|&p| (data.pref_idx0[p]..data.pref_idx0[p] + l).chain(data.pref_idx1[p]..data.pref_idx1[p] + l)).collect();
+    let idx: Vec<usize> = pairs
+        .iter()
+        .flat_map(|&p| {
+            (data.pref_idx0[p]..data.pref_idx0[p] + l)
+                .chain(data.pref_idx1[p]..data.pref_idx1[p] + l)
+        })
+        .collect();
     data.gather_sa(&idx)
 }
 
 /// Soft-label Bradley–Terry loss averaged over members and pairs.
-fn bt_loss(model: &RewardEnsemble, data: &TrainData, member_pairs: &[Vec<usize>], device: &Device) -> Tensor<1> {
+fn bt_loss(
+    model: &RewardEnsemble,
+    data: &TrainData,
+    member_pairs: &[Vec<usize>],
+    device: &Device,
+) -> Tensor<1> {
     let e = member_pairs.len();
     let b = member_pairs[0].len();
     let l = data.segment_len;
-    let rows: Vec<f32> = member_pairs.iter().flat_map(|p| pair_rows(data, p)).collect();
+    let rows: Vec<f32> = member_pairs
+        .iter()
+        .flat_map(|p| pair_rows(data, p))
+        .collect();
     let x = Tensor::<3>::from_data(TensorData::new(rows, [e, b * 2 * l, data.sa_dim()]), device);
     let r = model.members_forward(x).reshape([e, b, 2, l]).sum_dim(3);
     let r0 = r.clone().slice([0..e, 0..b, 0..1]).reshape([e, b]);
     let r1 = r.slice([0..e, 0..b, 1..2]).reshape([e, b]);
     let z = r1 - r0;
-    let y: Vec<f32> = member_pairs.iter().flat_map(|p| p.iter().map(|&k| data.pref_labels[k])).collect();
+    let y: Vec<f32> = member_pairs
+        .iter()
+        .flat_map(|p| p.iter().map(|&k| data.pref_labels[k]))
+        .collect();
     let y = Tensor::<2>::from_data(TensorData::new(y, [e, b]), device);
-    let ll = y.clone() * activation::log_sigmoid(z.clone()) + y.neg().add_scalar(1.0) * activation::log_sigmoid(z.neg());
+    let ll = y.clone() * activation::log_sigmoid(z.clone())
+        + y.neg().add_scalar(1.0) * activation::log_sigmoid(z.neg());
     ll.mean().neg()
 }
 
 /// Ensemble-mean accuracy on the non-tie pairs among `pairs` (1.0 when there are none).
 pub fn pair_accuracy(model: &RewardEnsemble, data: &TrainData, pairs: &[usize]) -> f64 {
-    let decided: Vec<usize> = pairs.iter().copied().filter(|&p| data.pref_labels[p] != 0.5).collect();
+    let decided: Vec<usize> = pairs
+        .iter()
+        .copied()
+        .filter(|&p| data.pref_labels[p] != 0.5)
+        .collect();
     if decided.is_empty() {
         return 1.0;
     }
@@ -113,7 +153,10 @@ pub fn pair_accuracy(model: &RewardEnsemble, data: &TrainData, pairs: &[usize]) 
     let l = data.segment_len;
     let mut correct = 0usize;
     for chunk in decided.chunks(256) {
-        let x = Tensor::<2>::from_data(TensorData::new(pair_rows(data, chunk), [chunk.len() * 2 * l, data.sa_dim()]), &device);
+        let x = Tensor::<2>::from_data(
+            TensorData::new(pair_rows(data, chunk), [chunk.len() * 2 * l, data.sa_dim()]),
+            &device,
+        );
         let r = to_vec(model.mean_reward(x));
         for (k, &p) in chunk.iter().enumerate() {
             let r0: f32 = r[k * 2 * l..k * 2 * l + l].iter().sum();
@@ -132,7 +175,11 @@ pub fn reward_table(model: &RewardEnsemble, data: &TrainData) -> Vec<f32> {
     let device = model.net.layers[0].weight.val().device();
     let all: Vec<usize> = (0..data.n).collect();
     all.chunks(8192)
-        .flat_map(|c| to_vec(model.mean_reward(Tensor::<2>::from_data(TensorData::new(data.gather_sa(c), [c.len(), data.sa_dim()]), &device))))
+        .flat_map(|c| {
+            to_vec(model.mean_reward(Tensor::<2>::from_data(
+                TensorData::new(data.gather_sa(c), [c.len(), data.sa_dim()]),
+                &device,
+            )))
+        })
         .collect()
 }
-

@@ -39,7 +39,12 @@ impl EliteAssignment {
             }
             gather.push(row);
         }
-        Self { members, group, gather: int_tensor(&gather, device), scatter: int_tensor(&scatter, device) }
+        Self {
+            members,
+            group,
+            gather: int_tensor(&gather, device),
+            scatter: int_tensor(&scatter, device),
+        }
     }
 }
 
@@ -53,7 +58,10 @@ pub struct DeltaScale {
 impl DeltaScale {
     pub fn new(data: &TrainData, device: &Device) -> Self {
         let d = data.obs_dim;
-        Self { mean: tensor2(data.delta_mean.clone(), 1, d, device), std: tensor2(data.delta_std.clone(), 1, d, device) }
+        Self {
+            mean: tensor2(data.delta_mean.clone(), 1, d, device),
+            std: tensor2(data.delta_std.clone(), 1, d, device),
+        }
     }
 }
 
@@ -83,7 +91,12 @@ pub fn model_step(
 }
 
 /// Standard-normal noise for one model step.
-pub fn step_noise(assign: &EliteAssignment, d: usize, rng: &mut ChaCha8Rng, device: &Device) -> Tensor<2> {
+pub fn step_noise(
+    assign: &EliteAssignment,
+    d: usize,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> Tensor<2> {
     let rows = assign.members * assign.group;
     tensor2(normals(rows * d, rng), rows, d, device)
 }

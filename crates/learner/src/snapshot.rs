@@ -1,10 +1,10 @@
 //! Policy snapshots: the policy and its normalisation as a wire message, and an [`Actor`]
 //! rebuilt from a snapshot alone (what evaluators run).
 
+use crate::data::normals;
 use crate::error::{LearnerError, Result};
 use crate::mcp::{load_module, module_bytes};
 use crate::nets::{Policy, tensor2, to_vec};
-use crate::data::normals;
 use burn::module::Module;
 use burn::tensor::{Device, activation};
 use mcp_proto::keys::Id;
@@ -16,9 +16,20 @@ pub const WEIGHTS_FORMAT: &str = "burnpack-tanh-gaussian-v1";
 
 /// Describe `policy` (trained on z-normalised states) as a snapshot.
 #[allow(clippy::too_many_arguments)]
-pub fn make_snapshot(policy: &Policy, norm: &NormStats, run_id: Id, step: u64, scheduled: bool, algorithm: &str, task: &str) -> Result<PolicySnapshot> {
+pub fn make_snapshot(
+    policy: &Policy,
+    norm: &NormStats,
+    run_id: Id,
+    step: u64,
+    scheduled: bool,
+    algorithm: &str,
+    task: &str,
+) -> Result<PolicySnapshot> {
     let net = &policy.net;
-    let hidden: Vec<u32> = net.layers[..net.layers.len() - 1].iter().map(|l| l.bias.val().dims()[2] as u32).collect();
+    let hidden: Vec<u32> = net.layers[..net.layers.len() - 1]
+        .iter()
+        .map(|l| l.bias.val().dims()[2] as u32)
+        .collect();
     let obs_dim = net.layers[0].weight.val().dims()[1] as u32;
     Ok(PolicySnapshot {
         run_id,
@@ -37,7 +48,10 @@ pub fn make_snapshot(policy: &Policy, norm: &NormStats, run_id: Id, step: u64, s
         norm: norm.clone(),
         weights_format: WEIGHTS_FORMAT.to_string(),
         weights: module_bytes(&policy.valid())?,
-        created_unix_ms: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0),
+        created_unix_ms: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_millis() as u64)
+            .unwrap_or(0),
     })
 }
 
@@ -54,18 +68,39 @@ pub struct Actor {
 impl Actor {
     pub fn from_snapshot(snap: &PolicySnapshot, device: &Device) -> Result<Self> {
         if snap.weights_format != WEIGHTS_FORMAT {
-            return Err(LearnerError::Snapshot(format!("weights format `{}` is not `{WEIGHTS_FORMAT}`", snap.weights_format)));
+            return Err(LearnerError::Snapshot(format!(
+                "weights format `{}` is not `{WEIGHTS_FORMAT}`",
+                snap.weights_format
+            )));
         }
         let arch = &snap.arch;
         let (d, a) = (arch.obs_dim as usize, arch.act_dim as usize);
         if snap.norm.mean.len() != d || snap.norm.std.len() != d {
-            return Err(LearnerError::Snapshot(format!("normalisation has {} / {} entries for obs_dim {d}", snap.norm.mean.len(), snap.norm.std.len())));
+            return Err(LearnerError::Snapshot(format!(
+                "normalisation has {} / {} entries for obs_dim {d}",
+                snap.norm.mean.len(),
+                snap.norm.std.len()
+            )));
         }
         let hidden: Vec<usize> = arch.hidden.iter().map(|&h| h as usize).collect();
         let mut rng = crate::mcp::stream(0, 99);
-        let template = Policy::new(d, a, &hidden, arch.activation, (arch.log_std_min, arch.log_std_max), &mut rng, device);
+        let template = Policy::new(
+            d,
+            a,
+            &hidden,
+            arch.activation,
+            (arch.log_std_min, arch.log_std_max),
+            &mut rng,
+            device,
+        );
         let policy = load_module(template, &snap.weights, "policy weights")?;
-        Ok(Self { policy, norm: snap.norm.clone(), device: device.clone(), obs_dim: d, act_dim: a })
+        Ok(Self {
+            policy,
+            norm: snap.norm.clone(),
+            device: device.clone(),
+            obs_dim: d,
+            act_dim: a,
+        })
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -82,14 +117,24 @@ impl Actor {
         let rows = obs.len() / self.obs_dim;
         let normed: Vec<f32> = obs
             .chunks(self.obs_dim)
-            .flat_map(|r| r.iter().zip(&self.norm.mean).zip(&self.norm.std).map(|((x, m), s)| (x - m) / s))
+            .flat_map(|r| {
+                r.iter()
+                    .zip(&self.norm.mean)
+                    .zip(&self.norm.std)
+                    .map(|((x, m), s)| (x - m) / s)
+            })
             .collect();
         let s = tensor2(normed, rows, self.obs_dim, &self.device);
         if deterministic {
             let (mean, _) = self.policy.forward(s);
             to_vec(activation::tanh(mean))
         } else {
-            let eps = tensor2(normals(rows * self.act_dim, rng), rows, self.act_dim, &self.device);
+            let eps = tensor2(
+                normals(rows * self.act_dim, rng),
+                rows,
+                self.act_dim,
+                &self.device,
+            );
             to_vec(self.policy.sample(s, eps).action)
         }
     }

@@ -36,10 +36,20 @@ impl World {
         }
     }
     fn next(&self, s: &[f32], a: &[f32]) -> Vec<f32> {
-        (0..D).map(|i| s[i] + 0.1 * (0..D).map(|j| self.m[i][j] * s[j]).sum::<f32>() + 0.2 * (0..A).map(|j| self.b[i][j] * a[j]).sum::<f32>()).collect()
+        (0..D)
+            .map(|i| {
+                s[i] + 0.1 * (0..D).map(|j| self.m[i][j] * s[j]).sum::<f32>()
+                    + 0.2 * (0..A).map(|j| self.b[i][j] * a[j]).sum::<f32>()
+            })
+            .collect()
     }
     fn reward(&self, s: &[f32], a: &[f32]) -> f32 {
-        (s.iter().chain(a).zip(&self.w).map(|(x, w)| x * w).sum::<f32>()).tanh()
+        (s.iter()
+            .chain(a)
+            .zip(&self.w)
+            .map(|(x, w)| x * w)
+            .sum::<f32>())
+        .tanh()
     }
 }
 
@@ -54,7 +64,10 @@ fn synthetic(episodes: usize, pairs: usize, seed: u64) -> (TrainData, World) {
         let mut s: Vec<f32> = (0..D).map(|_| rng.random_range(-1.0..1.0)).collect();
         let bias: Vec<f32> = (0..A).map(|_| rng.random_range(-0.7..0.7)).collect();
         for _ in 0..EP {
-            let a: Vec<f32> = bias.iter().map(|b| (b + rng.random_range(-0.3f32..0.3)).clamp(-1.0, 1.0)).collect();
+            let a: Vec<f32> = bias
+                .iter()
+                .map(|b| (b + rng.random_range(-0.3f32..0.3)).clamp(-1.0, 1.0))
+                .collect();
             let s2 = world.next(&s, &a);
             rew.push(world.reward(&s, &a));
             obs.extend_from_slice(&s);
@@ -77,16 +90,28 @@ fn synthetic(episodes: usize, pairs: usize, seed: u64) -> (TrainData, World) {
         episode_of: (0..n).map(|i| (i / EP) as u32).collect(),
     };
     let len = 10;
-    let start = |rng: &mut ChaCha8Rng| rng.random_range(0..episodes) * EP + rng.random_range(0..=EP - len);
+    let start =
+        |rng: &mut ChaCha8Rng| rng.random_range(0..episodes) * EP + rng.random_range(0..=EP - len);
     let (mut idx0, mut idx1, mut labels) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..pairs {
         let (i, j) = (start(&mut rng), start(&mut rng));
         let (r0, r1): (f32, f32) = (rew[i..i + len].iter().sum(), rew[j..j + len].iter().sum());
         idx0.push(i);
         idx1.push(j);
-        labels.push(if r1 > r0 + 0.5 { 1.0 } else if r0 > r1 + 0.5 { 0.0 } else { 0.5 });
+        labels.push(if r1 > r0 + 0.5 {
+            1.0
+        } else if r0 > r1 + 0.5 {
+            0.0
+        } else {
+            0.5
+        });
     }
-    let prefs = Preferences { idx0, idx1, segment_len: len, labels };
+    let prefs = Preferences {
+        idx0,
+        idx1,
+        segment_len: len,
+        labels,
+    };
     (TrainData::new(&data, &prefs).unwrap(), world)
 }
 
@@ -118,10 +143,20 @@ fn reward_ensemble_recovers_preferences_of_a_known_reward() {
     let (data, _) = synthetic(40, 1000, 1);
     let mut cfg = small_config().reward;
     cfg.epochs = 60;
-    let (_, report) = reward_mle(&cfg, &data, &mut ChaCha8Rng::seed_from_u64(3), &training_device(), &mut Quiet).unwrap();
+    let (_, report) = reward_mle(
+        &cfg,
+        &data,
+        &mut ChaCha8Rng::seed_from_u64(3),
+        &training_device(),
+        &mut Quiet,
+    )
+    .unwrap();
     let acc = report.holdout_accuracy.unwrap();
     assert!(report.holdout_pairs >= 90, "{report:?}");
-    assert!(acc > 0.9, "held-out preference accuracy {acc:.3} ≤ 0.9: {report:?}");
+    assert!(
+        acc > 0.9,
+        "held-out preference accuracy {acc:.3} ≤ 0.9: {report:?}"
+    );
 }
 
 #[test]
@@ -131,11 +166,22 @@ fn dynamics_ensemble_recovers_a_known_linear_system() {
     cfg.max_epochs = 30;
     cfg.patience = 30;
     cfg.holdout_max = 600;
-    let (model, report) = dynamics_mle(&cfg, &data, &mut ChaCha8Rng::seed_from_u64(4), &training_device(), &mut Quiet).unwrap();
+    let (model, report) = dynamics_mle(
+        &cfg,
+        &data,
+        &mut ChaCha8Rng::seed_from_u64(4),
+        &training_device(),
+        &mut Quiet,
+    )
+    .unwrap();
     assert_eq!(report.elites.len(), 5);
     assert_eq!(model.members(), 5);
     // Standardised Δs targets have unit variance: an MSE of 0.02 explains 98 % of it.
-    assert!(report.elite_mse < 0.02, "elite holdout MSE {} (report {report:?})", report.elite_mse);
+    assert!(
+        report.elite_mse < 0.02,
+        "elite holdout MSE {} (report {report:?})",
+        report.elite_mse
+    );
 }
 
 #[test]
@@ -152,8 +198,16 @@ fn model_deviation_terms_are_zero_at_initialisation_and_a_conservative_step_lowe
         mcp.conservative_model_update().unwrap();
         gaps.push(mcp.conservative_gap(11).unwrap());
     }
-    assert!(gaps[1] < gaps[0], "one conservative step did not lower R_eval − R_sub: {gaps:?}");
-    assert!(gaps[5] < gaps[0] - 1e-3, "six steps lowered the gap only from {} to {}", gaps[0], gaps[5]);
+    assert!(
+        gaps[1] < gaps[0],
+        "one conservative step did not lower R_eval − R_sub: {gaps:?}"
+    );
+    assert!(
+        gaps[5] < gaps[0] - 1e-3,
+        "six steps lowered the gap only from {} to {}",
+        gaps[0],
+        gaps[5]
+    );
     let later = mcp.conservative_model_update().unwrap();
     assert!(later["e1"] > 0.0 && later["e2"] > 0.0, "{later:?}");
 }
@@ -175,9 +229,18 @@ fn policy_update_raises_the_model_return_and_lambda_b_keeps_actions_near_the_dat
     };
     let ((q0, _), (q_free, bc_free)) = run(0.0);
     let (_, (q_bc, bc_bc)) = run(10.0);
-    assert!(q_free > q0 + 0.05, "model return did not rise: {q0} → {q_free}");
-    assert!(q_bc > q0, "with λb the model return still rises: {q0} → {q_bc}");
-    assert!(bc_bc < 0.5 * bc_free, "λb = 10 keeps actions nearer the data: {bc_bc} vs {bc_free}");
+    assert!(
+        q_free > q0 + 0.05,
+        "model return did not rise: {q0} → {q_free}"
+    );
+    assert!(
+        q_bc > q0,
+        "with λb the model return still rises: {q0} → {q_bc}"
+    );
+    assert!(
+        bc_bc < 0.5 * bc_free,
+        "λb = 10 keeps actions nearer the data: {bc_bc} vs {bc_free}"
+    );
 }
 
 #[test]
@@ -190,26 +253,48 @@ fn snapshot_decoded_elsewhere_acts_identically_and_runs_are_deterministic() {
         b.train_step().unwrap();
     }
     let id = Id::new("t").unwrap();
-    let sa = make_snapshot(a.policy(), &data.norm, id.clone(), 12, true, "mcp", "synthetic").unwrap();
+    let sa = make_snapshot(
+        a.policy(),
+        &data.norm,
+        id.clone(),
+        12,
+        true,
+        "mcp",
+        "synthetic",
+    )
+    .unwrap();
     let sb = make_snapshot(b.policy(), &data.norm, id, 12, true, "mcp", "synthetic").unwrap();
-    assert!(sa.weights == sb.weights, "same seed, data and backend must give identical snapshots");
+    assert!(
+        sa.weights == sb.weights,
+        "same seed, data and backend must give identical snapshots"
+    );
 
     let wire = mcp_proto::codec::encode(&sa).unwrap();
     let back: mcp_proto::msg::PolicySnapshot = mcp_proto::codec::decode(&wire).unwrap();
     let here = Actor::from_snapshot(&sa, &inference_device()).unwrap();
     let there = Actor::from_snapshot(&back, &inference_device()).unwrap();
-    let raw: Vec<f32> = (0..5 * D).map(|i| ((i * 37) % 11) as f32 / 5.0 - 1.0).collect();
+    let raw: Vec<f32> = (0..5 * D)
+        .map(|i| ((i * 37) % 11) as f32 / 5.0 - 1.0)
+        .collect();
     let mut r1 = ChaCha8Rng::seed_from_u64(1);
     let mut r2 = ChaCha8Rng::seed_from_u64(1);
-    assert_eq!(here.act(&raw, true, &mut r1), there.act(&raw, true, &mut r2));
-    assert_eq!(here.act(&raw, false, &mut r1), there.act(&raw, false, &mut r2));
+    assert_eq!(
+        here.act(&raw, true, &mut r1),
+        there.act(&raw, true, &mut r2)
+    );
+    assert_eq!(
+        here.act(&raw, false, &mut r1),
+        there.act(&raw, false, &mut r2)
+    );
     let acts = there.act(&raw, true, &mut r1);
     assert_eq!(acts.len(), 5 * A);
     assert!(acts.iter().all(|x| x.abs() < 1.0));
     // A snapshot with a foreign format is refused with a clear error.
     let mut bad = back;
     bad.weights_format = "pickle".into();
-    let err = Actor::from_snapshot(&bad, &inference_device()).unwrap_err().to_string();
+    let err = Actor::from_snapshot(&bad, &inference_device())
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("pickle"), "{err}");
 }
 
@@ -232,15 +317,23 @@ fn resume_from_a_checkpoint_ends_with_the_weights_of_an_uninterrupted_run() {
     first.save_checkpoint(&ckpt).unwrap();
     drop(first);
     let hat2 = load_pretrained(&pre, &cfg, &data).unwrap().unwrap();
-    let mut resumed = Mcp::resume(cfg.clone(), data.clone(), hat2, training_device(), &ckpt).unwrap();
+    let mut resumed =
+        Mcp::resume(cfg.clone(), data.clone(), hat2, training_device(), &ckpt).unwrap();
     assert_eq!(resumed.step_count(), 13);
     while resumed.step_count() < 30 {
         resumed.train_step().unwrap();
     }
     let id = Id::new("t").unwrap();
-    let w_full = make_snapshot(full.policy(), &data.norm, id.clone(), 30, true, "mcp", "x").unwrap().weights;
-    let w_res = make_snapshot(resumed.policy(), &data.norm, id, 30, true, "mcp", "x").unwrap().weights;
-    assert!(w_full == w_res, "resumed run diverged from the uninterrupted one");
+    let w_full = make_snapshot(full.policy(), &data.norm, id.clone(), 30, true, "mcp", "x")
+        .unwrap()
+        .weights;
+    let w_res = make_snapshot(resumed.policy(), &data.norm, id, 30, true, "mcp", "x")
+        .unwrap()
+        .weights;
+    assert!(
+        w_full == w_res,
+        "resumed run diverged from the uninterrupted one"
+    );
 
     // A different config is refused rather than silently mixed.
     let mut other = cfg.clone();
@@ -272,21 +365,60 @@ fn a_diverging_run_stops_with_the_loss_named_and_the_checkpoint_intact() {
 fn config_defaults_task_table_and_overrides() {
     let (c, known) = LearnerConfig::for_task("lever-pull-v2");
     assert!(known);
-    assert_eq!((c.mcp.lambda1, c.mcp.lambda2, c.mcp.lambda_b), (1.0, 1e-2, 1e-2));
+    assert_eq!(
+        (c.mcp.lambda1, c.mcp.lambda2, c.mcp.lambda_b),
+        (1.0, 1e-2, 1e-2)
+    );
     let d = LearnerConfig::default();
-    assert_eq!((d.mcp.lambda1, d.mcp.lambda2, d.mcp.lambda_b, d.mcp.rollout_len, d.mcp.sub_len), (1.0, 0.01, 1.0, 3, 5));
-    assert_eq!((d.reward.members, d.dynamics.members, d.dynamics.elites), (3, 7, 5));
-    let o = d.clone().apply(Some("[mcp]\nlambda1 = 3.0\n"), &["mcp.e2=abs_loglik".into(), "mcp.lambda2=1".into(), "seed=4".into()]).unwrap();
+    assert_eq!(
+        (
+            d.mcp.lambda1,
+            d.mcp.lambda2,
+            d.mcp.lambda_b,
+            d.mcp.rollout_len,
+            d.mcp.sub_len
+        ),
+        (1.0, 0.01, 1.0, 3, 5)
+    );
+    assert_eq!(
+        (d.reward.members, d.dynamics.members, d.dynamics.elites),
+        (3, 7, 5)
+    );
+    let o = d
+        .clone()
+        .apply(
+            Some("[mcp]\nlambda1 = 3.0\n"),
+            &[
+                "mcp.e2=abs_loglik".into(),
+                "mcp.lambda2=1".into(),
+                "seed=4".into(),
+            ],
+        )
+        .unwrap();
     assert_eq!(o.mcp.lambda1, 3.0);
     assert_eq!(o.mcp.lambda2, 1.0);
     assert_eq!(o.seed, 4);
     assert_eq!(o.mcp.e2, mcp_learner::config::E2Kind::AbsLoglik);
-    let round: LearnerConfig = LearnerConfig::default().apply(Some(&o.to_toml()), &[]).unwrap();
+    let round: LearnerConfig = LearnerConfig::default()
+        .apply(Some(&o.to_toml()), &[])
+        .unwrap();
     assert_eq!(round, o);
-    for (bad, needle) in [("mcp.lambdaa=1", "unknown field `lambdaa`"), ("mcp.lambda1=-1", "lambda1"), ("dynamics.elites=9", "elites"), ("mcp.e2=foo", "e2")] {
-        let err = d.clone().apply(None, &[bad.into()]).unwrap_err().to_string();
+    for (bad, needle) in [
+        ("mcp.lambdaa=1", "unknown field `lambdaa`"),
+        ("mcp.lambda1=-1", "lambda1"),
+        ("dynamics.elites=9", "elites"),
+        ("mcp.e2=foo", "e2"),
+    ] {
+        let err = d
+            .clone()
+            .apply(None, &[bad.into()])
+            .unwrap_err()
+            .to_string();
         assert!(err.contains(needle), "`{bad}` gave `{err}`");
     }
-    let err = d.apply(Some("[mcp]\nnope = 1\n"), &[]).unwrap_err().to_string();
+    let err = d
+        .apply(Some("[mcp]\nnope = 1\n"), &[])
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("nope"), "{err}");
 }

@@ -1,0 +1,188 @@
+//! The learner node over a real router: snapshots and metrics reach a subscriber, a late
+//! client fetches every scheduled snapshot from the learner's store, and a run killed with
+//! SIGKILL resumes to the same final weights as an uninterrupted run.
+#![allow(clippy::unwrap_used)]
+
+use mcp_integration::{Proc, fast_train_args, router, small_dataset, wait_until};
+use mcp_learner::device::inference_device;
+use mcp_learner::snapshot::Actor;
+use mcp_proto::keys::{self, Id};
+use mcp_proto::msg::{PolicySnapshot, TrainingMetrics};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use zenoh::Wait;
+
+fn final_weights(run_dir: &std::path::Path, step: u64) -> Vec<u8> {
+    let bytes = std::fs::read(
+        run_dir
+            .join("snapshots")
+            .join(format!("step-{step:09}.snap")),
+    )
+    .unwrap();
+    mcp_proto::codec::decode::<PolicySnapshot>(&bytes)
+        .unwrap()
+        .weights
+}
+
+#[test]
+fn learner_publishes_snapshots_and_metrics_and_serves_late_joiners() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (data, prefs) = small_dataset(dir);
+    let (_router, endpoint) = router(dir);
+
+    let session = mcp_bus::open_client(&endpoint).unwrap();
+    let run = Id::new("node-test").unwrap();
+    let snaps: Arc<Mutex<Vec<PolicySnapshot>>> = Arc::default();
+    let metrics: Arc<Mutex<Vec<TrainingMetrics>>> = Arc::default();
+    let (s2, m2) = (snaps.clone(), metrics.clone());
+    let _sub_s = session
+        .declare_subscriber(keys::snapshot(&run, None))
+        .callback(move |sample| {
+            s2.lock()
+                .unwrap()
+                .push(mcp_proto::codec::decode(&sample.payload().to_bytes()).unwrap());
+        })
+        .wait()
+        .unwrap();
+    let _sub_m = session
+        .declare_subscriber(keys::metrics(&run))
+        .callback(move |sample| {
+            m2.lock()
+                .unwrap()
+                .push(mcp_proto::codec::decode_json(&sample.payload().to_bytes()).unwrap());
+        })
+        .wait()
+        .unwrap();
+
+    let run_dir = dir.join("run");
+    let mut args = fast_train_args(&data, &prefs, &run_dir.display().to_string(), 60);
+    args.extend(
+        [
+            "--router",
+            &endpoint,
+            "--run-id",
+            "node-test",
+            "--linger",
+            "30",
+        ]
+        .map(String::from),
+    );
+    let log = dir.join("train.log");
+    let args_ref: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut learner = Proc::spawn(&args_ref, &log);
+    wait_until(Duration::from_secs(240), || {
+        std::fs::read_to_string(&log)
+            .unwrap_or_default()
+            .contains("serving stored snapshots")
+    });
+
+    // Every snapshot reached the live subscriber intact, in order, on schedule.
+    let got: Vec<u64> = snaps.lock().unwrap().iter().map(|s| s.step).collect();
+    assert_eq!(got, vec![0, 20, 40, 60], "live snapshots");
+    assert!(
+        snaps
+            .lock()
+            .unwrap()
+            .iter()
+            .all(|s| s.scheduled && s.task == "drawer-open" && s.run_id == run)
+    );
+    let m = metrics.lock().unwrap();
+    assert!(
+        m.iter().any(|x| x.phase == "done" && x.step == 60),
+        "no final metrics: {:?}",
+        m.last()
+    );
+    assert!(m.iter().all(|x| x.values.values().all(|v| v.is_finite())));
+    drop(m);
+
+    // A client joining after the fact fetches every scheduled snapshot from the store, and the
+    // policy rebuilt from the fetched bytes acts exactly like the one streamed live.
+    let late = mcp_bus::open_client(&endpoint).unwrap();
+    let fetched = mcp_bus::fetch_snapshots(&late, &run, Duration::from_secs(10)).unwrap();
+    assert_eq!(
+        fetched.iter().map(|s| s.step).collect::<Vec<_>>(),
+        vec![0, 20, 40, 60]
+    );
+    let live = snaps.lock().unwrap().last().unwrap().clone();
+    assert!(fetched[3].weights == live.weights);
+    let obs: Vec<f32> = (0..39 * 3).map(|i| (i % 7) as f32 * 0.1).collect();
+    let mut r1 = rand_chacha_seed();
+    let mut r2 = rand_chacha_seed();
+    let dev = inference_device();
+    assert_eq!(
+        Actor::from_snapshot(&fetched[3], &dev)
+            .unwrap()
+            .act(&obs, true, &mut r1),
+        Actor::from_snapshot(&live, &dev)
+            .unwrap()
+            .act(&obs, true, &mut r2)
+    );
+    learner.kill();
+}
+
+fn rand_chacha_seed() -> rand_chacha::ChaCha8Rng {
+    rand::SeedableRng::seed_from_u64(0)
+}
+
+#[test]
+fn a_run_killed_mid_training_resumes_to_the_weights_of_an_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (data, prefs) = small_dataset(dir);
+
+    let whole = dir.join("whole");
+    let args = fast_train_args(&data, &prefs, &whole.display().to_string(), 60);
+    let args_ref: Vec<&str> = args.iter().map(String::as_str).collect();
+    mcp_integration::run_ok(&args_ref);
+
+    // Same run, SIGKILLed once it has checkpointed step ≥ 30, then resumed.
+    let cut = dir.join("cut");
+    let cut_s = cut.display().to_string();
+    let args = fast_train_args(&data, &prefs, &cut_s, 60);
+    let args_ref: Vec<&str> = args.iter().map(String::as_str).collect();
+    let log = dir.join("cut.log");
+    let mut p = Proc::spawn(&args_ref, &log);
+    wait_until(Duration::from_secs(240), || {
+        cut.join("snapshots").join("step-000000040.snap").exists()
+    });
+    p.kill();
+    assert!(
+        !cut.join("snapshots").join("step-000000060.snap").exists(),
+        "the run finished before it was killed"
+    );
+    // A second run into the same directory without --resume is refused.
+    let o = mcp_integration::mcp().args(&args_ref).output().unwrap();
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--resume"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let mut resume = fast_train_args(&data, &prefs, &cut_s, 60);
+    resume.push("--resume".into());
+    // --resume keeps the saved config: drop the --set/--seed flags.
+    let resume: Vec<&str> = resume.iter().map(String::as_str).collect();
+    let keep: Vec<&str> = strip_config_flags(&resume);
+    let out = mcp_integration::run_ok(&keep);
+    assert!(out.contains("done: 60 steps"), "{out}");
+    assert!(
+        final_weights(&whole, 60) == final_weights(&cut, 60),
+        "resumed run ended with other weights"
+    );
+}
+
+/// Remove `--set K=V` and `--seed N` pairs (the resumed run reads them from its config.toml).
+fn strip_config_flags<'a>(args: &[&'a str]) -> Vec<&'a str> {
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < args.len() {
+        if args[i] == "--set" || args[i] == "--seed" {
+            i += 2;
+            continue;
+        }
+        out.push(args[i]);
+        i += 1;
+    }
+    out
+}
