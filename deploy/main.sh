@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# The main job. For now (foundation issue): generate a drawer-open dataset and 1000
-# preferences, validate both and print their statistics. Safe to run again: generation is
-# deterministic for a seed, so a rerun rewrites identical data.
-#   TASK=lever-pull EPISODES=200 PREFS=1000 SEED=0 deploy/main.sh
+# The main job: generate a drawer-open dataset and 1000 preferences, validate them, train
+# MCP on them (reduced budget for a 2-core CPU: STEPS=10000, shortened pre-training), and
+# evaluate every snapshot in Meta-World through the sim-bridge. Safe to run again: data
+# generation is deterministic for a seed, and an existing run directory is resumed.
+#   TASK=lever-pull EPISODES=200 PREFS=1000 SEED=0 STEPS=10000 deploy/main.sh
 set -euo pipefail
 source "$(dirname "$0")/env.sh"
 "$MCP_ROOT/deploy/setup.sh"
@@ -12,6 +13,8 @@ TASK=${TASK:-drawer-open}
 EPISODES=${EPISODES:-200}
 PREFS=${PREFS:-1000}
 SEED=${SEED:-0}
+STEPS=${STEPS:-10000}
+EVERY=${EVERY:-2000}
 DIR=data/$TASK
 mkdir -p "$DIR"
 
@@ -24,3 +27,22 @@ echo
 echo "==> validated files"
 "$MCP_BIN" inspect --data "$DIR/dataset.npz" --prefs "$DIR/prefs-$PREFS.npz" \
     --results "docs/results/dataset-$TASK.json"
+
+RUN=runs/main-$TASK-s$SEED
+echo
+echo "==> MCP learner: $STEPS steps into $RUN (paper defaults and Table 7 λ; reward 100 epochs, dynamics ≤ 10)"
+resume=""; [ -f "$RUN/checkpoint.bin" ] && resume="--resume"
+if [ -n "$resume" ]; then
+    "$MCP_BIN" train --data "$DIR/dataset.npz" --prefs "$DIR/prefs-$PREFS.npz" --task "$TASK" \
+        --run-dir "$RUN" --steps "$STEPS" --snapshot-every "$EVERY" --checkpoint-every "$EVERY" --resume
+else
+    "$MCP_BIN" train --data "$DIR/dataset.npz" --prefs "$DIR/prefs-$PREFS.npz" --task "$TASK" \
+        --run-dir "$RUN" --seed "$SEED" --steps "$STEPS" --snapshot-every "$EVERY" --checkpoint-every "$EVERY" \
+        --set reward.epochs=100 --set dynamics.max_epochs=10
+fi
+echo
+echo "==> evaluating every snapshot (100 episodes each, authors' protocol)"
+rm -f "$RUN/evals.jsonl"
+"$MCP_BIN" eval --run-dir "$RUN" --episodes 100 --seed "$SEED"
+echo
+"$MCP_BIN" summarize --runs "$RUN" --data "$DIR/dataset.npz" --preferences "$PREFS"

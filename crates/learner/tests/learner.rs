@@ -422,3 +422,60 @@ fn config_defaults_task_table_and_overrides() {
         .to_string();
     assert!(err.contains("nope"), "{err}");
 }
+
+#[test]
+fn every_option_of_spec_section_2_trains_with_finite_terms() {
+    let (cfg, data, hat) = trained(10);
+    let variants: [(&str, &[&str]); 6] = [
+        (
+            "reinforce",
+            &["mcp.policy_grad=\"reinforce\"", "mcp.rollout_len=2"],
+        ),
+        ("value planner", &["mcp.planner=\"value\""]),
+        ("labelled E1 pairs", &["mcp.e1_pairs=\"labelled\""]),
+        ("abs-loglik E2", &["mcp.e2=\"abs_loglik\""]),
+        (
+            "no relative term, period 1",
+            &["mcp.relative=false", "mcp.model_update_period=1"],
+        ),
+        (
+            "ablations λ1 = λ2 = 0, constant KL",
+            &[
+                "mcp.lambda1=0",
+                "mcp.lambda2=0",
+                "mcp.kl_decay=\"constant\"",
+            ],
+        ),
+    ];
+    for (name, sets) in variants {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        let c = cfg.clone().apply(None, &sets).unwrap();
+        let mut mcp = Mcp::new(c.clone(), data.clone(), hat.clone(), training_device()).unwrap();
+        let (q0, _) = mcp.probe_policy(3);
+        let mut seen = std::collections::BTreeSet::new();
+        for _ in 0..12 {
+            let m = mcp.train_step().unwrap();
+            for (k, v) in &m.values {
+                assert!(v.is_finite(), "{name}: {k} = {v}");
+                seen.insert(k.clone());
+            }
+        }
+        for key in [
+            "policy_loss",
+            "bc",
+            "kl",
+            "model_loss",
+            "e1",
+            "e2",
+            "r_eval",
+            "r_sub",
+        ] {
+            assert!(seen.contains(key), "{name}: no `{key}` in {seen:?}");
+        }
+        if c.mcp.planner == mcp_learner::config::Planner::Value {
+            assert!(seen.contains("critic_loss"), "{name}: critic not trained");
+        }
+        let (q1, _) = mcp.probe_policy(3);
+        assert!(q1.is_finite() && q0.is_finite(), "{name}");
+    }
+}
