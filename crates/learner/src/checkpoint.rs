@@ -61,9 +61,13 @@ fn ckpt_err(path: &Path, problem: impl std::fmt::Display) -> LearnerError {
     }
 }
 
+/// Bumped whenever the pretrained models' structure or training changes, so older caches
+/// are retrained instead of refused.
+const MODEL_FORMAT: u32 = 2;
+
 fn pretrain_key(cfg: &LearnerConfig) -> String {
     format!(
-        "seed = {}\n{}\n{}",
+        "model format {MODEL_FORMAT}\nseed = {}\n{}\n{}",
         cfg.seed,
         toml::to_string(&cfg.reward).unwrap_or_default(),
         toml::to_string(&cfg.dynamics).unwrap_or_default()
@@ -111,8 +115,8 @@ fn dynamics_template(cfg: &LearnerConfig, data: &TrainData, device: &Device) -> 
     let d = &cfg.dynamics;
     DynamicsEnsemble::new(
         d.elites,
-        data.obs_dim,
-        data.act_dim,
+        data.sa_dim(),
+        data.dyn_dim(),
         &d.hidden,
         d.activation,
         &mut crate::mcp::stream(0, 98),

@@ -72,7 +72,7 @@ impl Mcp {
             r_eval = r_eval + reward_of(r, s.clone(), act.clone());
             if k + 1 < l {
                 let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &dev);
-                let noise = step_noise(&assign, d, &mut self.rng, &dev);
+                let noise = step_noise(&assign, self.data.dyn_dim(), &mut self.rng, &dev);
                 s = model_step(p, &self.scale, s, act, &assign, Some(noise));
             }
         }
@@ -142,7 +142,10 @@ impl Mcp {
             }
             E2Kind::AbsLoglik => {
                 let y = Tensor::<3>::from_data(
-                    burn::tensor::TensorData::new(self.data.gather_delta_target(&idx), [1, b, d]),
+                    burn::tensor::TensorData::new(
+                        self.data.gather_delta_target(&idx),
+                        [1, b, self.data.dyn_dim()],
+                    ),
                     &dev,
                 );
                 let ll = |mu: Tensor<3>, lv: Tensor<3>| {

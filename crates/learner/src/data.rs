@@ -25,9 +25,15 @@ pub struct TrainData {
     pub next_obs: Vec<f32>,
     /// Dataset true reward (only for IQL-style baselines and reports, never by MCP).
     pub reward: Vec<f32>,
-    /// Δ standardisation: target = (s̃' − s̃ − μΔ)/σΔ.
+    /// Dynamics target transform: target = (s̃' − s̃ − μΔ)/σΔ over the modelled dims.
     pub delta_mean: Vec<f32>,
     pub delta_std: Vec<f32>,
+    /// Per-dim variance of Δs̃ (the dynamics error is reported relative to it).
+    pub delta_var: Vec<f32>,
+    /// State dims whose Δ varies in the data; the dynamics model predicts only these (a dim
+    /// that never changes — Meta-World pads absent objects with zeros — would get a near-zero
+    /// variance whose huge NLL weight swamps the shared hidden layers).
+    pub dyn_dims: Vec<usize>,
     pub norm: NormStats,
     /// Episode index ranges.
     pub episodes: Vec<std::ops::Range<usize>>,
@@ -69,7 +75,19 @@ impl TrainData {
         let obs = norm(&raw_obs);
         let next_obs = norm(&raw_next);
         let delta: Vec<f32> = next_obs.iter().zip(&obs).map(|(a, b)| a - b).collect();
-        let (delta_mean, delta_std) = column_stats(&delta, d, DELTA_STD_FLOOR);
+        let (_, delta_std) = column_stats(&delta, d, DELTA_STD_FLOOR);
+        let dyn_dims: Vec<usize> = (0..d).filter(|&j| delta_std[j] > DELTA_STD_FLOOR).collect();
+        let spread = &delta_std;
+        if dyn_dims.is_empty() {
+            return Err(LearnerError::Data(
+                "no state dimension ever changes (next_observations == observations)".into(),
+            ));
+        }
+        let delta_var: Vec<f32> = spread.iter().map(|s| s * s).collect();
+        // Targets in z-normalised state units (the MBPO convention): dividing by the tiny
+        // per-dim std of Δ would ask for weights ~50× larger than a few thousand bounded Adam
+        // steps reach (measured: holdout error stuck at ~85 % of the variance).
+        let (delta_mean, delta_std) = (vec![0f32; d], vec![1f32; d]);
         let act: Vec<f32> = data.actions.iter().copied().collect();
         let mut fingerprint = 0xcbf2_9ce4_8422_2325_u64;
         for x in raw_obs.iter().step_by(7).chain(act.iter().step_by(3)) {
@@ -86,6 +104,8 @@ impl TrainData {
             reward: data.rewards.to_vec(),
             delta_mean,
             delta_std,
+            delta_var,
+            dyn_dims,
             norm: NormStats { mean, std },
             episodes: data.episodes.clone(),
             terminal: data.terminals.clone(),
@@ -125,12 +145,17 @@ impl TrainData {
         gather(&self.act, self.act_dim, idx)
     }
 
-    /// Standardised Δs targets of the given transitions.
+    /// Number of state dims the dynamics model predicts.
+    pub fn dyn_dim(&self) -> usize {
+        self.dyn_dims.len()
+    }
+
+    /// Dynamics targets of the given transitions, `[idx.len(), dyn_dim]`.
     pub fn gather_delta_target(&self, idx: &[usize]) -> Vec<f32> {
         let d = self.obs_dim;
-        let mut out = Vec::with_capacity(idx.len() * d);
+        let mut out = Vec::with_capacity(idx.len() * self.dyn_dims.len());
         for &i in idx {
-            for j in 0..d {
+            for &j in &self.dyn_dims {
                 let delta = self.next_obs[i * d + j] - self.obs[i * d + j];
                 out.push((delta - self.delta_mean[j]) / self.delta_std[j]);
             }

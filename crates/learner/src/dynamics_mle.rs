@@ -21,7 +21,8 @@ pub struct DynamicsReport {
     pub train_transitions: usize,
     pub holdout_transitions: usize,
     pub epochs: usize,
-    /// Holdout MSE (standardised Δs units) of every member, and the chosen elites.
+    /// Holdout MSE of every member relative to the variance of its targets (mean over the
+    /// modelled dims; 0 = perfect, 1 = no better than the mean change), and the elites.
     pub holdout_mse: Vec<f64>,
     pub elites: Vec<usize>,
     /// Mean holdout MSE of the elites.
@@ -46,8 +47,8 @@ pub fn dynamics_mle(
     let e = cfg.members;
     let mut model = DynamicsEnsemble::new(
         e,
-        data.obs_dim,
-        data.act_dim,
+        data.sa_dim(),
+        data.dyn_dim(),
         &cfg.hidden,
         cfg.activation,
         rng,
@@ -75,11 +76,14 @@ pub fn dynamics_mle(
                 device,
             );
             let y = Tensor::<3>::from_data(
-                TensorData::new(data.gather_delta_target(&idx), [e, batch, data.obs_dim]),
+                TensorData::new(data.gather_delta_target(&idx), [e, batch, data.dyn_dim()]),
                 device,
             );
             let (mean, logvar) = model.forward(x);
-            let nll = ((mean - y).powi_scalar(2) * logvar.clone().neg().exp() + logvar).mean();
+            // Mean by squared error; log-variance by the Gaussian NLL at the detached mean.
+            let mse = (mean.clone() - y.clone()).powi_scalar(2).mean();
+            let nll = mse
+                + ((mean.detach() - y).powi_scalar(2) * logvar.clone().neg().exp() + logvar).mean();
             let loss = nll + model.bound_penalty();
             last = finite(step, "dynamics_nll", scalar(loss.clone()))?;
             let grads = GradientsParams::from_grads(loss.backward(), &model);
@@ -143,10 +147,18 @@ fn mean_of(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len().max(1) as f64
 }
 
-/// Per-member MSE of the predicted mean on `idx` (standardised Δs).
+/// Per-member holdout error of the predicted mean on `idx`, relative to the variance of each
+/// modelled dim's target (0 = perfect, 1 = no better than the mean change), averaged over dims.
 pub fn holdout_mse(model: &DynamicsEnsemble, data: &TrainData, idx: &[usize]) -> Vec<f64> {
     let device = model.max_logvar.val().device();
-    let e = model.max_logvar.val().dims()[0];
+    let e = model.members();
+    let k = data.dyn_dim();
+    let inv_var: Vec<f32> = data
+        .dyn_dims
+        .iter()
+        .map(|&j| (data.delta_std[j] * data.delta_std[j] / data.delta_var[j]).min(1e12))
+        .collect();
+    let w = Tensor::<3>::from_data(TensorData::new(inv_var, [1, 1, k]), &device);
     let mut sums = vec![0f64; e];
     for c in idx.chunks(4096) {
         let x = Tensor::<2>::from_data(
@@ -154,13 +166,12 @@ pub fn holdout_mse(model: &DynamicsEnsemble, data: &TrainData, idx: &[usize]) ->
             &device,
         );
         let y = Tensor::<2>::from_data(
-            TensorData::new(data.gather_delta_target(c), [c.len(), data.obs_dim]),
+            TensorData::new(data.gather_delta_target(c), [c.len(), k]),
             &device,
         );
         let (mean, _) = model.forward(x.unsqueeze_dim(0));
         let se = to_vec(
-            (mean - y.unsqueeze_dim(0))
-                .powi_scalar(2)
+            ((mean - y.unsqueeze_dim(0)).powi_scalar(2) * w.clone())
                 .sum_dim(2)
                 .sum_dim(1),
         );
@@ -168,6 +179,6 @@ pub fn holdout_mse(model: &DynamicsEnsemble, data: &TrainData, idx: &[usize]) ->
             sums[m] += f64::from(*v);
         }
     }
-    let denom = (idx.len() * data.obs_dim).max(1) as f64;
+    let denom = (idx.len() * k).max(1) as f64;
     sums.iter().map(|s| s / denom).collect()
 }

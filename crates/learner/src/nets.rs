@@ -117,6 +117,16 @@ impl EnsMlp {
         self.layers[0].weight.val().dims()[0]
     }
 
+    /// The last hidden layer's activations (everything but the output layer).
+    pub fn features(&self, x: Tensor<3>) -> Tensor<3> {
+        let last = self.layers.len() - 1;
+        let mut h = x;
+        for layer in &self.layers[..last] {
+            h = self.activation.apply(layer.forward(h));
+        }
+        h
+    }
+
     /// `x [E, B, in]` (or `[1, B, in]`, broadcast to every member) → `[E, B, out]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let last = self.layers.len() - 1;
@@ -171,10 +181,11 @@ pub struct DynamicsEnsemble {
 }
 
 impl DynamicsEnsemble {
+    /// `in_dim` = state + action; `out_dim` = the modelled state dims.
     pub fn new(
         members: usize,
-        obs_dim: usize,
-        act_dim: usize,
+        in_dim: usize,
+        out_dim: usize,
         hidden: &[usize],
         activation: Activation,
         rng: &mut ChaCha8Rng,
@@ -183,18 +194,19 @@ impl DynamicsEnsemble {
         Self {
             net: EnsMlp::new(
                 members,
-                obs_dim + act_dim,
+                in_dim,
                 hidden,
-                2 * obs_dim,
+                2 * out_dim,
                 activation,
                 rng,
                 device,
             ),
-            max_logvar: param(Tensor::full([members, 1, obs_dim], 0.5, device), rng),
-            min_logvar: param(Tensor::full([members, 1, obs_dim], -10.0, device), rng),
+            max_logvar: param(Tensor::full([members, 1, out_dim], 0.5, device), rng),
+            min_logvar: param(Tensor::full([members, 1, out_dim], -10.0, device), rng),
         }
     }
 
+    /// Number of modelled state dims.
     pub fn obs_dim(&self) -> usize {
         self.max_logvar.val().dims()[2]
     }
@@ -206,10 +218,18 @@ impl DynamicsEnsemble {
     /// `sa [E or 1, B, in]` → (mean, logvar) of the standardised Δs, each `[E, B, D]`.
     pub fn forward(&self, sa: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
         let d = self.obs_dim();
-        let out = self.net.forward(sa);
+        // The variance head reads the features detached: its NLL gradient (weighted by 1/σ²)
+        // must not shape the features the mean relies on. Measured on drawer-open data, the
+        // joint NLL left the mean at ~80 % of the Δs variance where squared error alone
+        // reaches ~35 % in the same 3 epochs.
+        let h = self.net.features(sa);
+        let Some(last) = self.net.layers.last() else {
+            unreachable!("an MLP has an output layer")
+        };
+        let out = last.forward(h.clone());
         let [e, b, _] = out.dims();
-        let mean = out.clone().slice([0..e, 0..b, 0..d]);
-        let raw = out.slice([0..e, 0..b, d..2 * d]);
+        let mean = out.slice([0..e, 0..b, 0..d]);
+        let raw = last.forward(h.detach()).slice([0..e, 0..b, d..2 * d]);
         let max = self.max_logvar.val();
         let min = self.min_logvar.val();
         let logvar = max.clone() - activation::softplus(max - raw, 1.0);

@@ -109,7 +109,7 @@ impl Mcp {
     /// Q̃(s, a') = Σ_{k<l} r_t(s_k, a_k) along an l-step rollout under P_t from (s, a'),
     /// reparameterised so the gradient reaches π through every action and state.
     fn model_return(&mut self, s0: Tensor<2>, a0: Tensor<2>, l: usize) -> Tensor<1> {
-        let (b, d) = (s0.dims()[0], self.data.obs_dim);
+        let b = s0.dims()[0];
         let a_dim = self.data.act_dim;
         let dev = self.device.clone();
         let (r, p) = (&self.frozen.reward, &self.frozen.dynamics);
@@ -117,7 +117,7 @@ impl Mcp {
         let mut q = reward_of(r, s.clone(), act.clone());
         for _ in 1..l {
             let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &dev);
-            let noise = step_noise(&assign, d, &mut self.rng, &dev);
+            let noise = step_noise(&assign, self.data.dyn_dim(), &mut self.rng, &dev);
             s = model_step(p, &self.scale, s, act, &assign, Some(noise));
             act = self
                 .policy

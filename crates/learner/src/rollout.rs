@@ -48,19 +48,27 @@ impl EliteAssignment {
     }
 }
 
-/// Δs standardisation as tensors: s̃' = s̃ + μΔ + σΔ·d.
+/// Δs standardisation as tensors: s̃' = s̃ + μΔ + (σΔ·d)·Π.
 #[derive(Debug, Clone)]
 pub struct DeltaScale {
     mean: Tensor<2>,
     std: Tensor<2>,
+    /// One-hot `Π [k, D]` placing the k modelled dims (static dims keep their mean change).
+    place: Tensor<2>,
 }
 
 impl DeltaScale {
     pub fn new(data: &TrainData, device: &Device) -> Self {
-        let d = data.obs_dim;
+        let (d, k) = (data.obs_dim, data.dyn_dim());
+        let mut place = vec![0f32; k * d];
+        for (row, &j) in data.dyn_dims.iter().enumerate() {
+            place[row * d + j] = 1.0;
+        }
+        let std: Vec<f32> = data.dyn_dims.iter().map(|&j| data.delta_std[j]).collect();
         Self {
             mean: tensor2(data.delta_mean.clone(), 1, d, device),
-            std: tensor2(data.delta_std.clone(), 1, d, device),
+            std: tensor2(std, 1, k, device),
+            place: tensor2(place, k, d, device),
         }
     }
 }
@@ -75,7 +83,8 @@ pub fn model_step(
     assign: &EliteAssignment,
     noise: Option<Tensor<2>>,
 ) -> Tensor<2> {
-    let [b, d] = s.dims();
+    let b = s.dims()[0];
+    let d = p.obs_dim();
     let sa = Tensor::cat(vec![s.clone(), a], 1);
     let in_dim = sa.dims()[1];
     let (e, g) = (assign.members, assign.group);
@@ -87,7 +96,7 @@ pub fn model_step(
     };
     let delta = delta.reshape([e * g, d]).select(0, assign.scatter.clone());
     debug_assert_eq!(delta.dims(), [b, d]);
-    s + scale.mean.clone() + scale.std.clone() * delta
+    s + scale.mean.clone() + (scale.std.clone() * delta).matmul(scale.place.clone())
 }
 
 /// Standard-normal noise for one model step.
