@@ -65,23 +65,26 @@ pub struct TrainArgs {
     pub stop_after: Option<u64>,
 }
 
+/// A bar with rate, ETA and a message for the key losses.
+fn progress_bar(phase: &str, total: u64) -> ProgressBar {
+    let b = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template(
+            "{spinner} {prefix:>9} [{bar:25}] {pos}/{len} {per_sec} ETA {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    b.set_prefix(phase.to_string());
+    b
+}
+
 struct Bar {
     bar: Option<ProgressBar>,
 }
 
 impl Progress for Bar {
     fn update(&mut self, phase: &str, done: u64, total: u64, msg: &str) {
-        let bar = self.bar.get_or_insert_with(|| {
-            let b = ProgressBar::new(total).with_style(
-                ProgressStyle::with_template(
-                    "{spinner} {prefix:>9} [{bar:25}] {pos}/{len} {per_sec} ETA {eta} {msg}",
-                )
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
-            );
-            b.set_prefix(phase.to_string());
-            b
-        });
+        let bar = self.bar.get_or_insert_with(|| progress_bar(phase, total));
         bar.set_length(total);
         bar.set_position(done);
         bar.set_message(msg.to_string());
@@ -270,13 +273,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     if mcp.step_count() == 0 {
         publish_snapshot(&mcp, &mut bus, 0)?;
     }
-    let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template(
-            "{spinner} mcp [{bar:25}] {pos}/{len} {per_sec} ETA {eta} {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> "),
-    );
+    let bar = progress_bar("mcp", total);
     bar.set_position(mcp.step_count());
     let start_step = mcp.step_count();
     let loop_t0 = Instant::now();

@@ -74,6 +74,32 @@ fn pretrain_key(cfg: &LearnerConfig) -> String {
     )
 }
 
+/// Decode a file of ours and check its magic, version and data fingerprint.
+fn open<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    what: &str,
+    data: &TrainData,
+    header: impl Fn(&T) -> (&String, u32, u64),
+) -> Result<T> {
+    let bytes = read(path)?;
+    let (file, _): (T, usize) = bincode::serde::decode_from_slice(&bytes, bin())
+        .map_err(|e| ckpt_err(path, format!("not a {what}: {e}")))?;
+    let (magic, version, fingerprint) = header(&file);
+    if magic != MAGIC || version != CKPT_VERSION {
+        return Err(ckpt_err(
+            path,
+            format!("format {magic} v{version} is not {MAGIC} v{CKPT_VERSION}"),
+        ));
+    }
+    if fingerprint != data.fingerprint {
+        return Err(ckpt_err(
+            path,
+            format!("this {what} was made from a different dataset or preference file"),
+        ));
+    }
+    Ok(file)
+}
+
 fn read(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|source| LearnerError::Io {
         path: path.display().to_string(),
@@ -153,24 +179,9 @@ pub fn load_pretrained(
     cfg: &LearnerConfig,
     data: &TrainData,
 ) -> Result<Option<Pretrained>> {
-    let bytes = read(path)?;
-    let (file, _): (PretrainedFile, usize) = bincode::serde::decode_from_slice(&bytes, bin())
-        .map_err(|e| ckpt_err(path, format!("not a pretrained-model file: {e}")))?;
-    if file.magic != MAGIC || file.version != CKPT_VERSION {
-        return Err(ckpt_err(
-            path,
-            format!(
-                "format {} v{} is not {MAGIC} v{CKPT_VERSION}",
-                file.magic, file.version
-            ),
-        ));
-    }
-    if file.fingerprint != data.fingerprint {
-        return Err(ckpt_err(
-            path,
-            "it was trained on a different dataset or preference file",
-        ));
-    }
+    let file: PretrainedFile = open(path, "pretrained-model file", data, |f: &PretrainedFile| {
+        (&f.magic, f.version, f.fingerprint)
+    })?;
     if file.key != pretrain_key(cfg) {
         return Ok(None);
     }
@@ -233,25 +244,9 @@ impl Mcp {
         device: Device,
         path: &Path,
     ) -> Result<Self> {
-        let bytes = read(path)?;
-        let (file, _): (CheckpointFile, usize) =
-            bincode::serde::decode_from_slice(&bytes, bin())
-                .map_err(|e| ckpt_err(path, format!("not a checkpoint: {e}")))?;
-        if file.magic != MAGIC || file.version != CKPT_VERSION {
-            return Err(ckpt_err(
-                path,
-                format!(
-                    "format {} v{} is not {MAGIC} v{CKPT_VERSION}",
-                    file.magic, file.version
-                ),
-            ));
-        }
-        if file.fingerprint != data.fingerprint {
-            return Err(ckpt_err(
-                path,
-                "it was written for a different dataset or preference file",
-            ));
-        }
+        let file: CheckpointFile = open(path, "checkpoint", &data, |f: &CheckpointFile| {
+            (&f.magic, f.version, f.fingerprint)
+        })?;
         let mut saved: LearnerConfig =
             toml::from_str(&file.config).map_err(|e| ckpt_err(path, format!("config: {e}")))?;
         saved.mcp.steps = cfg.mcp.steps;

@@ -21,18 +21,11 @@ impl Mcp {
     pub fn policy_update(&mut self) -> Result<BTreeMap<String, f64>> {
         let m = self.cfg.mcp.clone();
         let (b, l) = (m.batch, m.rollout_len);
-        let (d, a) = (self.data.obs_dim, self.data.act_dim);
         let dev = self.device.clone();
         if self.step.is_multiple_of(m.kl_refresh) {
             self.policy_old = self.policy.valid();
         }
-        let idx = sample_from(&(0..self.data.n).collect::<Vec<_>>(), b, &mut self.rng);
-        let s = tensor2(self.data.gather_obs(&idx), b, d, &dev);
-        let a_data = tensor2(self.data.gather_act(&idx), b, a, &dev);
-        let first = self.policy.sample(
-            s.clone(),
-            tensor2(normals(b * a, &mut self.rng), b, a, &dev),
-        );
+        let (s, a_data, first) = self.policy_batch();
 
         let (objective, q_mean) = match (m.policy_grad, m.planner) {
             (PolicyGrad::Reparam, Planner::Model) => {
@@ -90,7 +83,17 @@ impl Mcp {
     /// stream `seed` draws (the run's stream is untouched). Diagnostics and tests.
     pub fn probe_policy(&mut self, seed: u64) -> (f64, f64) {
         let saved = std::mem::replace(&mut self.rng, crate::mcp::stream(seed, 8));
-        let (b, l) = (self.cfg.mcp.batch, self.cfg.mcp.rollout_len);
+        let l = self.cfg.mcp.rollout_len;
+        let (s, a_data, first) = self.policy_batch();
+        let q = scalar(self.model_return(s, first.action.clone(), l).mean());
+        let bc = scalar((first.action - a_data).powi_scalar(2).sum_dim(1).mean());
+        self.rng = saved;
+        (q, bc)
+    }
+
+    /// Step (b)(ii): a batch of dataset (s, a) and a' ~ π_t(·|s), reparameterised.
+    fn policy_batch(&mut self) -> (Tensor<2>, Tensor<2>, PolicySample) {
+        let b = self.cfg.mcp.batch;
         let (d, a) = (self.data.obs_dim, self.data.act_dim);
         let dev = self.device.clone();
         let idx = sample_from(&(0..self.data.n).collect::<Vec<_>>(), b, &mut self.rng);
@@ -100,10 +103,7 @@ impl Mcp {
             s.clone(),
             tensor2(normals(b * a, &mut self.rng), b, a, &dev),
         );
-        let q = scalar(self.model_return(s, first.action.clone(), l).mean());
-        let bc = scalar((first.action - a_data).powi_scalar(2).sum_dim(1).mean());
-        self.rng = saved;
-        (q, bc)
+        (s, a_data, first)
     }
 
     /// Q̃(s, a') = Σ_{k<l} r_t(s_k, a_k) along an l-step rollout under P_t from (s, a'),
