@@ -6,11 +6,11 @@
 //! s_sub for l steps under P; (iv) one Adam step on the trainable copies r and P.
 
 use crate::config::{E1Pairs, E2Kind};
-use crate::data::{TrainData, normals, sample_from};
+use crate::data::{TrainData, sample_from};
 use crate::error::{Result, finite};
 use crate::mcp::Mcp;
 use crate::nets::{scalar, tensor2};
-use crate::rollout::{EliteAssignment, model_step, reward_of, step_noise};
+use crate::rollout::rollout_return;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
@@ -60,22 +60,8 @@ impl Mcp {
 
         // (iii) τ_eval: π_t (no parameter gradient) rolled out for l steps under P.
         let pi = self.policy.clone().no_grad();
-        let mut s = tensor2(self.data.gather_obs(&starts), b, d, &dev);
-        let mut r_eval = Tensor::<1>::zeros([b], &dev);
-        for k in 0..l {
-            let act = pi
-                .sample(
-                    s.clone(),
-                    tensor2(normals(b * a, &mut self.rng), b, a, &dev),
-                )
-                .action;
-            r_eval = r_eval + reward_of(r, s.clone(), act.clone());
-            if k + 1 < l {
-                let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &dev);
-                let noise = step_noise(&assign, self.data.dyn_dim(), &mut self.rng, &dev);
-                s = model_step(p, &self.scale, s, act, &assign, Some(noise));
-            }
-        }
+        let s_sub = tensor2(self.data.gather_obs(&starts), b, d, &dev);
+        let r_eval = rollout_return(&pi, r, p, &self.scale, s_sub, None, l, &mut self.rng);
 
         // E1 = mean_n |(R_r(σ1) − R_r(σ0)) − (R_r̂(σ1) − R_r̂(σ0))|.
         let (seg0, seg1) = match m.e1_pairs {

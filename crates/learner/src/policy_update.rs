@@ -11,7 +11,7 @@ use crate::data::{normals, sample_from};
 use crate::error::{Result, finite};
 use crate::mcp::Mcp;
 use crate::nets::{EnsMlp, PolicySample, gaussian_kl, scalar, tensor2};
-use crate::rollout::{EliteAssignment, model_step, reward_of, step_noise};
+use crate::rollout::{EliteAssignment, model_step, reward_of, rollout_return};
 use burn::module::{Module, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
@@ -109,26 +109,17 @@ impl Mcp {
     /// Q̃(s, a') = Σ_{k<l} r_t(s_k, a_k) along an l-step rollout under P_t from (s, a'),
     /// reparameterised so the gradient reaches π through every action and state.
     fn model_return(&mut self, s0: Tensor<2>, a0: Tensor<2>, l: usize) -> Tensor<1> {
-        let b = s0.dims()[0];
-        let a_dim = self.data.act_dim;
-        let dev = self.device.clone();
         let (r, p) = (&self.frozen.reward, &self.frozen.dynamics);
-        let (mut s, mut act) = (s0, a0);
-        let mut q = reward_of(r, s.clone(), act.clone());
-        for _ in 1..l {
-            let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &dev);
-            let noise = step_noise(&assign, self.data.dyn_dim(), &mut self.rng, &dev);
-            s = model_step(p, &self.scale, s, act, &assign, Some(noise));
-            act = self
-                .policy
-                .sample(
-                    s.clone(),
-                    tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &dev),
-                )
-                .action;
-            q = q + reward_of(r, s.clone(), act.clone());
-        }
-        q
+        rollout_return(
+            &self.policy,
+            r,
+            p,
+            &self.scale,
+            s0,
+            Some(a0),
+            l,
+            &mut self.rng,
+        )
     }
 
     /// The authors' REINFORCE variant: l-step rollouts with each row's elite mean (no gradient

@@ -2,7 +2,7 @@
 //! with a random elite per row, and the ensemble-mean reward of (s, a) rows.
 
 use crate::data::{TrainData, normals, permutation};
-use crate::nets::{DynamicsEnsemble, RewardEnsemble, int_tensor, tensor2};
+use crate::nets::{DynamicsEnsemble, Policy, RewardEnsemble, int_tensor, tensor2};
 use burn::tensor::{Device, Int, Tensor};
 use rand_chacha::ChaCha8Rng;
 
@@ -113,4 +113,47 @@ pub fn step_noise(
 /// Ensemble-mean r(s, a) of rows → `[B]`.
 pub fn reward_of(r: &RewardEnsemble, s: Tensor<2>, a: Tensor<2>) -> Tensor<1> {
     r.mean_reward(Tensor::cat(vec![s, a], 1))
+}
+
+/// Σ_{k<l} r(s_k, a_k) along an l-step rollout from `s0` under `p`, with a_k ~ π(·|s_k)
+/// reparameterised (a_0 = `a0` when given) and s_{k+1} ~ P(·|s_k, a_k) under a random elite
+/// per row. The rewards of all l steps are evaluated in one batched pass at the end.
+#[allow(clippy::too_many_arguments)]
+pub fn rollout_return(
+    policy: &Policy,
+    r: &RewardEnsemble,
+    p: &DynamicsEnsemble,
+    scale: &DeltaScale,
+    s0: Tensor<2>,
+    a0: Option<Tensor<2>>,
+    l: usize,
+    rng: &mut ChaCha8Rng,
+) -> Tensor<1> {
+    let [b, _] = s0.dims();
+    let a_dim = policy.act_dim();
+    let dev = s0.device();
+    let (mut states, mut actions) = (Vec::with_capacity(l), Vec::with_capacity(l));
+    let mut s = s0;
+    let mut given = a0;
+    for k in 0..l {
+        let act = match given.take() {
+            Some(a) => a,
+            None => {
+                policy
+                    .sample(s.clone(), tensor2(normals(b * a_dim, rng), b, a_dim, &dev))
+                    .action
+            }
+        };
+        states.push(s.clone());
+        actions.push(act.clone());
+        if k + 1 < l {
+            let assign = EliteAssignment::random(b, p.members(), rng, &dev);
+            let noise = step_noise(&assign, p.obs_dim(), rng, &dev);
+            s = model_step(p, scale, s, act, &assign, Some(noise));
+        }
+    }
+    reward_of(r, Tensor::cat(states, 0), Tensor::cat(actions, 0))
+        .reshape([l, b])
+        .sum_dim(0)
+        .reshape([b])
 }
