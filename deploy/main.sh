@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The main job: generate a drawer-open dataset and 1000 preferences, validate them, train
-# MCP on them (reduced budget for a 2-core CPU: STEPS=10000, shortened pre-training), and
+# MCP on them (reduced budget for a 2-core CPU: STEPS=20000, shortened pre-training), and
 # evaluate every snapshot in Meta-World through the sim-bridge. Safe to run again: data
 # generation is deterministic for a seed, and an existing run directory is resumed.
-#   TASK=lever-pull EPISODES=200 PREFS=1000 SEED=0 STEPS=10000 deploy/main.sh
+#   TASK=lever-pull EPISODES=200 PREFS=1000 SEED=0 STEPS=20000 deploy/main.sh
 set -euo pipefail
 source "$(dirname "$0")/env.sh"
 "$MCP_ROOT/deploy/setup.sh"
@@ -13,7 +13,7 @@ TASK=${TASK:-drawer-open}
 EPISODES=${EPISODES:-200}
 PREFS=${PREFS:-1000}
 SEED=${SEED:-0}
-STEPS=${STEPS:-10000}
+STEPS=${STEPS:-20000}
 EVERY=${EVERY:-2000}
 DIR=data/$TASK
 mkdir -p "$DIR"
