@@ -20,7 +20,9 @@ pub fn backend_name() -> &'static str {
 pub fn inference_device() -> Device {
     #[cfg(feature = "flex")]
     return Device::flex();
+    // Deprecated upstream in 0.22 (SPEC §7); kept as the optional comparison backend.
     #[cfg(all(not(feature = "flex"), feature = "ndarray"))]
+    #[allow(deprecated)]
     return Device::ndarray();
 }
 
