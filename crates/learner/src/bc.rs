@@ -4,7 +4,7 @@
 //! Loss: mean‖tanh(μ(s)) − a‖² over dataset (s, a), Adam.
 
 use crate::config::LearnerConfig;
-use crate::data::{TrainData, sample_from};
+use crate::data::{TrainData, sample_indices};
 use crate::error::{Result, finite};
 use crate::mcp::stream;
 use crate::nets::{Policy, scalar, tensor2};
@@ -38,9 +38,8 @@ pub fn behaviour_cloning(
         device,
     );
     let mut optim = AdamConfig::new().with_epsilon(m.adam_eps as f32).init();
-    let all: Vec<usize> = (0..data.n).collect();
     for step in 0..steps {
-        let idx = sample_from(&all, m.batch, &mut rng);
+        let idx = sample_indices(data.n, m.batch, &mut rng);
         let s = tensor2(data.gather_obs(&idx), m.batch, data.obs_dim, device);
         let a = tensor2(data.gather_act(&idx), m.batch, data.act_dim, device);
         let (mean, _) = policy.forward(s);

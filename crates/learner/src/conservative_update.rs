@@ -6,7 +6,7 @@
 //! s_sub for l steps under P; (iv) one Adam step on the trainable copies r and P.
 
 use crate::config::{E1Pairs, E2Kind};
-use crate::data::{TrainData, sample_from};
+use crate::data::{TrainData, sample_from, sample_indices};
 use crate::error::{Result, finite};
 use crate::mcp::Mcp;
 use crate::nets::{scalar, tensor2};
@@ -70,8 +70,7 @@ impl Mcp {
                 sample_from(&self.seg_starts, m.e1_batch, &mut self.rng),
             ),
             E1Pairs::Labelled => {
-                let all: Vec<usize> = (0..self.data.pref_labels.len()).collect();
-                let pick = sample_from(&all, m.e1_batch, &mut self.rng);
+                let pick = sample_indices(self.data.pref_labels.len(), m.e1_batch, &mut self.rng);
                 (
                     pick.iter().map(|&k| self.data.pref_idx0[k]).collect(),
                     pick.iter().map(|&k| self.data.pref_idx1[k]).collect(),
@@ -111,8 +110,7 @@ impl Mcp {
             .mean();
 
         // E2 = mean over dataset (s, a) of the divergence between P(·|s,a) and P̂(·|s,a).
-        let all: Vec<usize> = (0..self.data.n).collect();
-        let idx = sample_from(&all, b, &mut self.rng);
+        let idx = sample_indices(self.data.n, b, &mut self.rng);
         let sa = tensor2(self.data.gather_sa(&idx), b, d + a, &dev);
         let (mu, lv) = p.forward(sa.clone().unsqueeze_dim(0));
         let (mu_hat, lv_hat) = self.hat.dynamics_hat.forward(sa.inner().unsqueeze_dim(0));

@@ -206,6 +206,12 @@ pub fn column_stats(v: &[f32], width: usize, floor: f32) -> (Vec<f32>, Vec<f32>)
     (mean, std)
 }
 
+/// `k` indices drawn uniformly from `0..n` with replacement (the same draws as
+/// `sample_from` over the pool `0..n`, without building it).
+pub fn sample_indices(n: usize, k: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    (0..k).map(|_| rng.random_range(0..n)).collect()
+}
+
 /// `k` draws from `pool` with replacement.
 pub fn sample_from(pool: &[usize], k: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
     (0..k)

@@ -7,7 +7,7 @@
 //! loss = −Q̃.mean()/mean|Q̃| + λb·mean‖a' − a‖² + β_KL·KL(π(·|s) ‖ π_old(·|s))
 
 use crate::config::{Planner, PolicyGrad};
-use crate::data::{normals, sample_from};
+use crate::data::{normals, sample_indices};
 use crate::error::{Result, finite};
 use crate::mcp::Mcp;
 use crate::nets::{EnsMlp, PolicySample, gaussian_kl, scalar, tensor2};
@@ -96,7 +96,7 @@ impl Mcp {
         let b = self.cfg.mcp.batch;
         let (d, a) = (self.data.obs_dim, self.data.act_dim);
         let dev = self.device.clone();
-        let idx = sample_from(&(0..self.data.n).collect::<Vec<_>>(), b, &mut self.rng);
+        let idx = sample_indices(self.data.n, b, &mut self.rng);
         let s = tensor2(self.data.gather_obs(&idx), b, d, &dev);
         let a_data = tensor2(self.data.gather_act(&idx), b, a, &dev);
         let first = self.policy.sample(
@@ -175,7 +175,7 @@ impl Mcp {
         let (d, a) = (self.data.obs_dim, self.data.act_dim);
         let dev = self.device.clone();
         let inner = dev.clone().inner();
-        let idx = sample_from(&(0..self.data.n).collect::<Vec<_>>(), b, &mut self.rng);
+        let idx = sample_indices(self.data.n, b, &mut self.rng);
         let s = tensor2(self.data.gather_obs(&idx), b, d, &inner);
         let act = tensor2(self.data.gather_act(&idx), b, a, &inner);
         let s2 = tensor2(self.data.gather_next_obs(&idx), b, d, &inner);
