@@ -10,6 +10,12 @@ mod summarize;
 mod train;
 
 use anyhow::Result;
+
+/// mimalloc keeps freed pages for reuse. The learner allocates its activations afresh every
+/// step, and with glibc's allocator ~10 % of a training step went to page faults on freshly
+/// mapped memory (docs/RESULTS.md, learner throughput).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
