@@ -263,7 +263,7 @@ impl Mcp {
             dynamics: mcp.models.dynamics.clone(),
         };
         mcp.models = load_module(models, &file.models, "models")?;
-        mcp.frozen = mcp.models.clone().no_grad();
+        mcp.refresh_frozen();
         mcp.model_optim = load_optim(mcp.model_optim, &file.model_optim, path)?;
         mcp.policy = load_module(mcp.policy.clone(), &file.policy, "policy")?;
         mcp.policy_old = load_module(

@@ -102,6 +102,11 @@ pub struct Mcp {
     pub(crate) models: Models,
     /// The same weights without parameter gradients, for step (b).
     pub(crate) frozen: Models,
+    /// The same weights on the inference device, for the gradient-free rollouts of the
+    /// `reinforce` objective and the critic's TD targets.
+    pub(crate) frozen_inner: Models,
+    /// Δs scale on the inference device.
+    pub(crate) scale_inner: DeltaScale,
     pub(crate) model_optim: ModuleOptimizer,
     pub(crate) policy: Policy,
     /// π_old of the KL trust region (inference device).
@@ -183,6 +188,8 @@ impl Mcp {
         Ok(Self {
             scale: DeltaScale::new(&data, &device),
             frozen: models.clone().no_grad(),
+            frozen_inner: models.valid(),
+            scale_inner: DeltaScale::new(&data, &device.clone().inner()),
             models,
             model_optim: adam(m.adam_eps),
             policy_old: policy.valid(),
@@ -226,7 +233,7 @@ impl Mcp {
         let mut values = BTreeMap::new();
         if self.step.is_multiple_of(self.cfg.mcp.model_update_period) {
             values.extend(self.conservative_model_update()?);
-            self.frozen = self.models.clone().no_grad();
+            self.refresh_frozen();
         }
         if self.critic.is_some() {
             values.extend(self.critic_update()?);
@@ -237,6 +244,12 @@ impl Mcp {
             step: self.step,
             values,
         })
+    }
+
+    /// Re-derive the gradient-free copies of (r, P) after the models changed.
+    pub(crate) fn refresh_frozen(&mut self) {
+        self.frozen = self.models.clone().no_grad();
+        self.frozen_inner = self.models.valid();
     }
 
     /// β_KL at the current step.

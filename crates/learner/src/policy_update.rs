@@ -130,8 +130,11 @@ impl Mcp {
         let dev = self.device.clone();
         let inner = dev.clone().inner();
         let pi = self.policy.valid();
-        let (r, p) = (self.frozen.reward.valid(), self.frozen.dynamics.valid());
-        let scale = crate::rollout::DeltaScale::new(&self.data, &inner);
+        let (r, p, scale) = (
+            &self.frozen_inner.reward,
+            &self.frozen_inner.dynamics,
+            &self.scale_inner,
+        );
         let mut s = s0.inner();
         let (mut states, mut us, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
         for k in 0..l {
@@ -139,12 +142,12 @@ impl Mcp {
                 s.clone(),
                 tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &inner),
             );
-            rewards.push(reward_of(&r, s.clone(), sample.action.clone()));
+            rewards.push(reward_of(r, s.clone(), sample.action.clone()));
             states.push(s.clone());
             us.push(sample.u);
             if k + 1 < l {
                 let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &inner);
-                s = model_step(&p, &scale, s, sample.action, &assign, None);
+                s = model_step(p, scale, s, sample.action, &assign, None);
             }
         }
         // Returns-to-go G_k = Σ_{j≥k} r_j, standardised over the batch and k.
@@ -184,7 +187,7 @@ impl Mcp {
             .map(|&i| if self.data.terminal[i] { 0.0 } else { 1.0 })
             .collect();
         let not_done = Tensor::<1>::from_floats(not_done.as_slice(), &inner);
-        let r = reward_of(&self.frozen.reward.valid(), s.clone(), act.clone());
+        let r = reward_of(&self.frozen_inner.reward, s.clone(), act.clone());
         let a2 = self
             .policy
             .valid()
