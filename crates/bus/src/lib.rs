@@ -121,30 +121,17 @@ impl Bus {
     /// Put an encoded snapshot on `run/{run}/snapshot/{step}`, blocking rather than dropping
     /// it under congestion.
     pub fn publish_snapshot(&self, snap: &PolicySnapshot, encoded: Vec<u8>) -> Result<()> {
-        let key = keys::snapshot(&snap.run_id, Some(snap.step));
-        self.session
-            .put(&key, encoded)
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(|e| BusError::Op {
-                op: "put",
-                key,
-                problem: e.to_string(),
-            })
+        put_reliable(
+            &self.session,
+            &keys::snapshot(&snap.run_id, Some(snap.step)),
+            encoded,
+        )
     }
 
     /// Put training metrics as JSON on `run/{run}/metrics`.
     pub fn publish_metrics(&self, m: &TrainingMetrics) -> Result<()> {
         let key = keys::metrics(&m.run_id);
-        let json = codec::encode_json(m)?;
-        self.session
-            .put(&key, json)
-            .wait()
-            .map_err(|e| BusError::Op {
-                op: "put",
-                key,
-                problem: e.to_string(),
-            })
+        put_reliable(&self.session, &key, codec::encode_json(m)?)
     }
 
     /// Answer queries on `run/{run}/snapshot/*` from the `.snap` files in `dir` (file names
@@ -239,7 +226,17 @@ pub fn fetch_snapshots(
     run: &Id,
     timeout: std::time::Duration,
 ) -> Result<Vec<PolicySnapshot>> {
-    let key = keys::snapshot(run, None);
+    fetch_snapshots_matching(session, &keys::snapshot(run, None), timeout)
+}
+
+/// Fetch every stored snapshot whose key matches `key` (e.g. [`keys::all_snapshots`]) from
+/// the learners' stores, sorted by (run, step) and without duplicates.
+pub fn fetch_snapshots_matching(
+    session: &zenoh::Session,
+    key: &str,
+    timeout: std::time::Duration,
+) -> Result<Vec<PolicySnapshot>> {
+    let key = key.to_owned();
     let replies = session
         .get(&key)
         .timeout(timeout)
@@ -261,7 +258,164 @@ pub fn fetch_snapshots(
             Err(e) => tracing::warn!("error reply to {key}: {e:?}"),
         }
     }
-    out.sort_by_key(|s| s.step);
-    out.dedup_by_key(|s| s.step);
+    out.sort_by(|a, b| (&a.run_id, a.step).cmp(&(&b.run_id, b.step)));
+    out.dedup_by(|a, b| a.run_id == b.run_id && a.step == b.step);
     Ok(out)
+}
+
+/// Put `payload` on `key`, blocking rather than dropping it under congestion (results,
+/// claims and snapshots must all arrive).
+pub fn put_reliable(session: &zenoh::Session, key: &str, payload: Vec<u8>) -> Result<()> {
+    session
+        .put(key, payload)
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(|e| BusError::Op {
+            op: "put",
+            key: key.to_owned(),
+            problem: e.to_string(),
+        })
+}
+
+/// Ask every queryable matching `key` and collect the raw reply payloads (with their keys)
+/// until `timeout`.
+pub fn query_all(
+    session: &zenoh::Session,
+    key: &str,
+    timeout: std::time::Duration,
+) -> Result<Vec<(String, Vec<u8>)>> {
+    let replies = session
+        .get(key)
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| BusError::Op {
+            op: "get",
+            key: key.to_owned(),
+            problem: e.to_string(),
+        })?;
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        match reply.result() {
+            Ok(sample) => out.push((
+                sample.key_expr().to_string(),
+                sample.payload().to_bytes().into_owned(),
+            )),
+            Err(e) => tracing::warn!("error reply to {key}: {e:?}"),
+        }
+    }
+    Ok(out)
+}
+
+/// Declare this node's liveliness token `alive/{role}/{node}`; it vanishes when the token is
+/// dropped or the process dies (~ms after a SIGKILL on loopback, the 10 s lease on a silent
+/// network loss).
+pub fn declare_alive(
+    session: &zenoh::Session,
+    role: keys::NodeRole,
+    node: &Id,
+) -> Result<zenoh::liveliness::LivelinessToken> {
+    let key = keys::alive(role, node);
+    session
+        .liveliness()
+        .declare_token(&key)
+        .wait()
+        .map_err(|e| BusError::Op {
+            op: "declare liveliness token",
+            key,
+            problem: e.to_string(),
+        })
+}
+
+/// A flag set by the first SIGINT or SIGTERM, for nodes that shut down cleanly (finish or
+/// hand back what they hold, then close their session). A second signal kills the process
+/// as usual.
+pub fn shutdown_flag() -> Result<Arc<AtomicBool>> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let flag = Arc::new(AtomicBool::new(false));
+    for sig in [SIGINT, SIGTERM] {
+        // Order matters: the first registration exits on a second signal once the flag is
+        // already set; the second sets the flag.
+        signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone())
+            .and_then(|_| signal_hook::flag::register(sig, flag.clone()))
+            .map_err(|e| BusError::Op {
+                op: "install signal handler",
+                key: String::new(),
+                problem: e.to_string(),
+            })?;
+    }
+    Ok(flag)
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn unix_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
+/// This machine's host name (`/proc/sys/kernel/hostname`, `$HOSTNAME`, or `localhost`).
+pub fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .map(|s| s.trim().to_owned())
+        .filter(|s| !s.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "localhost".into())
+}
+
+/// A node id `<prefix>-<host>-<pid>`, with characters that ids cannot hold replaced by `_`.
+pub fn default_node_id(prefix: &str) -> Id {
+    let raw = format!("{prefix}-{}-{}", host_name(), std::process::id());
+    let clean: String = raw
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .take(128)
+        .collect();
+    Id::new(clean).unwrap_or_else(|_| {
+        Id::new(format!("{prefix}-{}", std::process::id())).expect("prefix-pid is a valid id")
+    })
+}
+
+/// Decoders for samples: the payload must decode, validate, and agree with the key it came
+/// on (a result for run A published on run B's key is dropped, not filed under B).
+pub mod samples {
+    use mcp_proto::codec;
+    use mcp_proto::keys::{self, Id};
+    use mcp_proto::msg::{EvalResult, PolicySnapshot, TrainingMetrics};
+
+    fn check_run_step(key: &str, what: &str, run: &Id, step: u64) -> Result<(), String> {
+        match keys::parse_run_step(key, what) {
+            Some((r, s)) if r == *run && s == step => Ok(()),
+            Some((r, s)) => Err(format!("key names {r}@{s} but the payload is {run}@{step}")),
+            None => Err(format!("`{key}` is not a {what} key")),
+        }
+    }
+
+    /// A policy snapshot (bincode) from `run/{run}/snapshot/{step}`.
+    pub fn snapshot(key: &str, bytes: &[u8]) -> Result<PolicySnapshot, String> {
+        let s: PolicySnapshot = codec::decode(bytes).map_err(|e| e.to_string())?;
+        check_run_step(key, "snapshot", &s.run_id, s.step).map(|()| s)
+    }
+
+    /// An evaluation result (JSON) from `run/{run}/eval/{step}`.
+    pub fn eval_result(key: &str, bytes: &[u8]) -> Result<EvalResult, String> {
+        let r: EvalResult = codec::decode_json(bytes).map_err(|e| e.to_string())?;
+        check_run_step(key, "eval", &r.run_id, r.step).map(|()| r)
+    }
+
+    /// Training metrics (JSON) from `run/{run}/metrics`.
+    pub fn metrics(key: &str, bytes: &[u8]) -> Result<TrainingMetrics, String> {
+        let m: TrainingMetrics = codec::decode_json(bytes).map_err(|e| e.to_string())?;
+        if key == keys::metrics(&m.run_id) {
+            Ok(m)
+        } else {
+            Err(format!("metrics of run {} on `{key}`", m.run_id))
+        }
+    }
 }

@@ -4,6 +4,7 @@ mod bench;
 mod data;
 mod evaluate;
 mod learner_bench;
+mod nodes;
 mod pyrun;
 mod results;
 mod summarize;
@@ -51,6 +52,14 @@ enum Command {
     Router(RouterArgs),
     /// Benchmark MCP gradient steps/s (model vs policy update) and pre-training times.
     BenchLearner(learner_bench::BenchLearnerArgs),
+    /// An evaluator node: evaluates the snapshots published on the bus, sharing the work.
+    Evaluator(nodes::EvaluatorArgs),
+    /// Record every run's metrics and evaluations under runs/<run>/, with a learning-curve plot.
+    Recorder(nodes::RecorderArgs),
+    /// Live table of runs (or JSON lines) from the bus.
+    Watch(nodes::WatchArgs),
+    /// Learning curves of recorded runs as a PNG.
+    Plot(nodes::PlotArgs),
     /// Score runs from their evaluations (mean of the last 5) and write the result file.
     Summarize(summarize::SummarizeArgs),
 }
@@ -63,19 +72,27 @@ struct RouterArgs {
 }
 
 fn router(a: RouterArgs) -> Result<()> {
-    let _session = mcp_bus::open_router(&a.listen)?;
+    let stop = mcp_bus::shutdown_flag()?;
+    let session = mcp_bus::open_router(&a.listen)?;
     println!("router listening on {}", a.listen);
-    // Route until killed (SIGINT/SIGTERM end the process; the session closes with it).
-    loop {
-        std::thread::park();
+    // Route until SIGINT/SIGTERM, then close the session so clients see it go.
+    while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+        std::thread::sleep(std::time::Duration::from_millis(100));
     }
+    use zenoh::Wait;
+    session
+        .close()
+        .wait()
+        .map_err(|e| anyhow::anyhow!("closing the router: {e}"))?;
+    println!("router stopped");
+    Ok(())
 }
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -87,6 +104,10 @@ fn main() -> Result<()> {
         Command::BenchBridge(a) => bench::bench_bridge(a),
         Command::Train(a) => train::train(a),
         Command::Eval(a) => evaluate::eval(a),
+        Command::Evaluator(a) => nodes::evaluator(a),
+        Command::Recorder(a) => nodes::recorder(a),
+        Command::Watch(a) => nodes::watch(a),
+        Command::Plot(a) => nodes::plot(a),
         Command::Bc(a) => train::bc(a),
         Command::Router(a) => router(a),
         Command::BenchLearner(a) => learner_bench::bench_learner(a),

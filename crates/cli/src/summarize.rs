@@ -35,35 +35,41 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
     )
 }
 
+/// A run directory's evaluations, (step → success rate), from its `evals.jsonl`.
+pub fn read_evals(dir: &std::path::Path) -> Result<BTreeMap<u64, f64>> {
+    let path = dir.join("evals.jsonl");
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "reading {} (record the run with `mcp recorder`, or run `mcp eval --run-dir`)",
+            path.display()
+        )
+    })?;
+    let mut evals: BTreeMap<u64, f64> = BTreeMap::new();
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let v: serde_json::Value =
+            serde_json::from_str(line).with_context(|| format!("{}:{}", path.display(), i + 1))?;
+        let (Some(step), Some(rate)) = (v["step"].as_u64(), v["success_rate"].as_f64()) else {
+            bail!("{}:{}: no step/success_rate", path.display(), i + 1);
+        };
+        evals.entry(step).or_insert(rate);
+    }
+    if evals.is_empty() {
+        bail!("{} has no evaluations", path.display());
+    }
+    Ok(evals)
+}
+
 pub fn summarize(a: SummarizeArgs) -> Result<()> {
     let mut scores = Vec::new();
     let mut curves: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
     let mut fields = Map::new();
     let mut steps = 0u64;
     for dir in &a.runs {
-        let path = dir.join("evals.jsonl");
-        let text = std::fs::read_to_string(&path).with_context(|| {
-            format!(
-                "reading {} (run `mcp eval --run-dir` first)",
-                path.display()
-            )
-        })?;
-        let mut evals: BTreeMap<u64, f64> = BTreeMap::new();
-        for (i, line) in text
-            .lines()
-            .enumerate()
-            .filter(|(_, l)| !l.trim().is_empty())
-        {
-            let v: serde_json::Value = serde_json::from_str(line)
-                .with_context(|| format!("{}:{}", path.display(), i + 1))?;
-            let (Some(step), Some(rate)) = (v["step"].as_u64(), v["success_rate"].as_f64()) else {
-                bail!("{}:{}: no step/success_rate", path.display(), i + 1);
-            };
-            evals.insert(step, rate);
-        }
-        if evals.is_empty() {
-            bail!("{} has no evaluations", path.display());
-        }
+        let evals = read_evals(dir)?;
         let last: Vec<f64> = evals.values().rev().take(a.last).copied().collect();
         let score = mean_std(&last).0;
         let name = dir

@@ -78,16 +78,41 @@ fn progress_bar(phase: &str, total: u64) -> ProgressBar {
     b
 }
 
-struct Bar {
+/// Pre-training progress: a bar, and (with a bus) metrics in the phase's units (epochs), at
+/// most once a second, so watchers see the run before its first MCP step.
+struct Bar<'a> {
     bar: Option<ProgressBar>,
+    bus: Option<(&'a mcp_bus::Bus, &'a Id, Instant)>,
+    last_publish: Option<Instant>,
 }
 
-impl Progress for Bar {
+impl Progress for Bar<'_> {
     fn update(&mut self, phase: &str, done: u64, total: u64, msg: &str) {
         let bar = self.bar.get_or_insert_with(|| progress_bar(phase, total));
         bar.set_length(total);
         bar.set_position(done);
         bar.set_message(msg.to_string());
+        if let Some((bus, run, t0)) = self.bus
+            && self
+                .last_publish
+                .is_none_or(|t| t.elapsed().as_secs_f64() >= 1.0)
+        {
+            self.last_publish = Some(Instant::now());
+            let per_s = bar.per_sec();
+            let m = TrainingMetrics {
+                run_id: run.clone(),
+                step: done.min(total),
+                total_steps: total,
+                phase: phase.to_owned(),
+                steps_per_s: if per_s.is_finite() { per_s } else { 0.0 },
+                wall_s: t0.elapsed().as_secs_f64(),
+                snapshot_every: 0,
+                values: Default::default(),
+            };
+            if let Err(e) = bus.publish_metrics(&m) {
+                tracing::warn!("publishing pre-training metrics: {e}");
+            }
+        }
     }
 
     fn finish(&mut self, _phase: &str) {
@@ -195,7 +220,12 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
         None => None,
     };
-    let mut bar = Bar { bar: None };
+    let stop = mcp_bus::shutdown_flag()?;
+    let mut bar = Bar {
+        bar: None,
+        bus: bus.as_ref().map(|b| (b, &run_id, t0)),
+        last_publish: None,
+    };
 
     let pre_path = dir.join("pretrained.bin");
     let cached = if pre_path.exists() {
@@ -249,8 +279,8 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let mut metrics_file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
-        .open(dir.join("metrics.jsonl"))
-        .context("opening metrics.jsonl")?;
+        .open(dir.join("learner-metrics.jsonl"))
+        .context("opening learner-metrics.jsonl")?;
     let publish_snapshot =
         |mcp: &Mcp, bus: &mut Option<mcp_bus::Bus>, step: u64| -> Result<PolicySnapshot> {
             let scheduled = step.is_multiple_of(a.snapshot_every) || step == total;
@@ -299,6 +329,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 phase: "mcp".into(),
                 steps_per_s: sps,
                 wall_s: t0.elapsed().as_secs_f64(),
+                snapshot_every: a.snapshot_every,
                 values: last.clone(),
             };
             writeln!(
@@ -306,7 +337,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 "{}",
                 String::from_utf8_lossy(&mcp_proto::codec::encode_json(&tm)?)
             )
-            .context("writing metrics.jsonl")?;
+            .context("writing learner-metrics.jsonl")?;
             if let Some(b) = bus.as_mut() {
                 b.publish_metrics(&tm)?;
             }
@@ -316,6 +347,17 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
         if step.is_multiple_of(a.checkpoint_every) || step == total {
             mcp.save_checkpoint(&ckpt)?;
+        }
+        if stop.load(std::sync::atomic::Ordering::SeqCst) {
+            bar.abandon();
+            mcp.save_checkpoint(&ckpt)?;
+            println!(
+                "interrupted at step {step}: checkpoint saved; continue with the same command and --resume"
+            );
+            if let Some(b) = bus {
+                b.close()?;
+            }
+            return Ok(());
         }
         if a.stop_after.is_some_and(|n| step - start_step >= n) {
             bar.abandon();
@@ -340,6 +382,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
             phase: "done".into(),
             steps_per_s: sps,
             wall_s: t0.elapsed().as_secs_f64(),
+            snapshot_every: a.snapshot_every,
             values: last,
         };
         b.publish_metrics(&tm)?;
@@ -350,7 +393,10 @@ pub fn train(a: TrainArgs) -> Result<()> {
                 "serving stored snapshots for {} s more (--linger)",
                 a.linger
             );
-            std::thread::sleep(std::time::Duration::from_secs(a.linger));
+            let until = Instant::now() + std::time::Duration::from_secs(a.linger);
+            while Instant::now() < until && !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
         }
         b.close()?;
     }
@@ -418,7 +464,11 @@ pub fn bc(a: BcArgs) -> Result<()> {
         .unwrap_or_else(|| "bc".into());
     let run_id = Id::new(&run_name).with_context(|| format!("run id `{run_name}`"))?;
     let device = training_device();
-    let mut bar = Bar { bar: None };
+    let mut bar = Bar {
+        bar: None,
+        bus: None,
+        last_publish: None,
+    };
     let t0 = Instant::now();
     let mut write = |step: u64, p: &mcp_learner::nets::Policy| -> mcp_learner::Result<()> {
         let snap = make_snapshot(p, &data.norm, run_id.clone(), step, true, "bc", &task)?;

@@ -66,8 +66,27 @@ pub struct TrainingMetrics {
     pub phase: String,
     pub steps_per_s: f64,
     pub wall_s: f64,
+    /// Scheduled snapshots are taken at step 0, every `snapshot_every` steps and at
+    /// `total_steps`; 0 when the publisher does not say.
+    #[serde(default)]
+    pub snapshot_every: u64,
     /// Named scalar values (losses, E1, E2, …).
     pub values: BTreeMap<String, f64>,
+}
+
+impl TrainingMetrics {
+    /// The steps of every scheduled snapshot of the run, when the schedule is known.
+    pub fn schedule(&self) -> Option<Vec<u64>> {
+        (self.snapshot_every > 0).then(|| {
+            let mut v: Vec<u64> = (0..=self.total_steps)
+                .step_by(self.snapshot_every as usize)
+                .collect();
+            if v.last() != Some(&self.total_steps) {
+                v.push(self.total_steps);
+            }
+            v
+        })
+    }
 }
 
 /// Evaluation protocol of SPEC §5.
@@ -109,12 +128,26 @@ pub struct EvalRequest {
     pub seed: u64,
 }
 
-/// An evaluator's claim on a snapshot, so that M evaluators evaluate each snapshot once.
+/// What an [`EvalClaim`] says about a snapshot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClaimKind {
+    /// "I would like to evaluate it": concurrent proposals are settled by rank.
+    Propose,
+    /// "I am evaluating it": final while the evaluator is alive.
+    Started,
+    /// "I am not evaluating it after all" (lost the rank, shut down, or cannot evaluate it).
+    Release,
+}
+
+/// An evaluator's claim on a snapshot, so that M evaluators evaluate each snapshot once
+/// (the protocol is described in `crates/evaluator/src/ledger.rs`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalClaim {
     pub run_id: Id,
     pub step: u64,
     pub evaluator_id: Id,
+    pub kind: ClaimKind,
     pub unix_ms: u64,
 }
 
@@ -131,6 +164,12 @@ pub struct EvalResult {
     pub episode_lengths: Vec<u32>,
     pub wall_s: f64,
     pub evaluator_id: Id,
+    /// Seed of the episode resets (episode `i` resets with `seed·1_000_003 + i`).
+    pub seed: u64,
+    /// When the snapshot was created and when its evaluation started (Unix ms), so the
+    /// publish→evaluation latency can be read off every result.
+    pub snapshot_unix_ms: u64,
+    pub started_unix_ms: u64,
 }
 
 /// A scalar value of a trial's configuration.

@@ -47,6 +47,9 @@ fn eval_result() -> EvalResult {
         episode_lengths: vec![500, 120],
         wall_s: 3.0,
         evaluator_id: id("eval-0"),
+        seed: 7,
+        snapshot_unix_ms: 1_700_000_000_000,
+        started_unix_ms: 1_700_000_000_250,
     }
 }
 
@@ -209,9 +212,35 @@ proptest! {
             phase: "mcp".into(),
             steps_per_s: sps,
             wall_s: 1.0,
+            snapshot_every: 5000,
             values: BTreeMap::from([("loss".to_owned(), loss)]),
         };
         prop_assert_eq!(decode_json::<TrainingMetrics>(&encode_json(&m).unwrap()).unwrap(), m.clone());
         prop_assert_eq!(decode::<TrainingMetrics>(&encode(&m).unwrap()).unwrap(), m);
     }
+}
+
+#[test]
+fn metrics_schedule_lists_every_scheduled_step() {
+    let mut m = TrainingMetrics {
+        run_id: id("r"),
+        step: 0,
+        total_steps: 12_000,
+        phase: "mcp".into(),
+        steps_per_s: 0.0,
+        wall_s: 0.0,
+        snapshot_every: 5000,
+        values: BTreeMap::new(),
+    };
+    assert_eq!(m.schedule(), Some(vec![0, 5000, 10_000, 12_000]));
+    m.total_steps = 10_000;
+    assert_eq!(m.schedule(), Some(vec![0, 5000, 10_000]));
+    m.snapshot_every = 0;
+    assert_eq!(m.schedule(), None);
+    // A metrics message from a tool that does not know the field still decodes.
+    let json = br#"{"schema":1,"kind":"training_metrics","run_id":"r","step":1,"total_steps":2,"phase":"mcp","steps_per_s":1.0,"wall_s":1.0,"values":{}}"#;
+    assert_eq!(
+        decode_json::<TrainingMetrics>(json).unwrap().snapshot_every,
+        0
+    );
 }

@@ -1,0 +1,578 @@
+//! The evaluator node: a Zenoh client that follows the snapshots of one run (or every run),
+//! takes its share of them through the [`Ledger`](crate::ledger) claim protocol, evaluates
+//! them through the sim-bridge on a thread of its own, and publishes the results as JSON.
+//!
+//! Threads: zenoh's callbacks only decode and forward [`Event`]s; the control loop owns the
+//! ledger (claims, results, liveliness, queries, heartbeats); the evaluation thread owns the
+//! env pool and the policy. So claims are answered and settled while an evaluation runs.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use mcp_bus::{put_reliable, unix_ms};
+use mcp_learner::device::inference_device;
+use mcp_learner::snapshot::Actor;
+use mcp_proto::codec;
+use mcp_proto::keys::{self, Id, NodeRole};
+use mcp_proto::msg::{EvalClaim, EvalResult, Heartbeat, PolicySnapshot};
+use mcp_sim_bridge::{BridgeConfig, EnvPool};
+use zenoh::Wait;
+use zenoh::query::{ConsolidationMode, Query};
+use zenoh::sample::SampleKind;
+
+use crate::ledger::{Key, Ledger, Settle};
+use crate::rollout::{EvalOutcome, evaluate_resilient};
+use crate::{EvaluatorConfig, EvaluatorError, Result};
+
+/// What the control loop reacts to.
+enum Event {
+    Snapshot(Arc<PolicySnapshot>),
+    Claim(EvalClaim),
+    Result(EvalResult),
+    Alive(Id),
+    Gone(Id),
+    ClaimQuery(Query),
+    ResultQuery(Query),
+    Done {
+        key: Key,
+        started_unix_ms: u64,
+        outcome: std::result::Result<EvalOutcome, String>,
+    },
+}
+
+/// A job for the evaluation thread.
+struct Job {
+    key: Key,
+    snapshot: Arc<PolicySnapshot>,
+    started_unix_ms: u64,
+}
+
+/// What a node did, returned when it stops.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct NodeSummary {
+    pub evaluated: Vec<Key>,
+    /// Messages dropped because they failed to decode, had another schema or made no sense.
+    pub dropped_messages: u64,
+}
+
+/// Counts and logs a message that could not be used.
+#[derive(Clone)]
+struct Dropped(Arc<Mutex<u64>>);
+
+impl Dropped {
+    fn drop_msg(&self, key: &str, why: impl std::fmt::Display) {
+        let mut n = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        *n += 1;
+        tracing::warn!(%key, dropped = *n, "dropping message: {why}");
+    }
+    fn count(&self) -> u64 {
+        *self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+fn op_err(op: &'static str, key: &str, e: impl std::fmt::Display) -> EvaluatorError {
+    EvaluatorError::Bus(mcp_bus::BusError::Op {
+        op,
+        key: key.to_owned(),
+        problem: e.to_string(),
+    })
+}
+
+/// Runs one evaluator node until `stop` is set (SIGINT/SIGTERM in the CLI) or, with
+/// `cfg.exit_after`, after that many evaluations.
+pub fn run(
+    cfg: &EvaluatorConfig,
+    bridge: BridgeConfig,
+    stop: Arc<AtomicBool>,
+) -> Result<NodeSummary> {
+    cfg.validate()?;
+    let me = cfg.node_id()?;
+    let session = mcp_bus::open_client(&cfg.router)?;
+    let (tx, rx) = mpsc::channel::<Event>();
+    let dropped = Dropped(Arc::new(Mutex::new(0)));
+    let run_part = cfg.run.as_ref().map_or("*".to_owned(), |r| r.to_string());
+    let root = keys::root();
+    let snap_key = format!("{root}/run/{run_part}/snapshot/*");
+    let claim_key = format!("{root}/run/{run_part}/eval-claim/*");
+    let result_key = format!("{root}/run/{run_part}/eval/*");
+    let alive_key = keys::all_alive(NodeRole::Evaluator);
+
+    // Subscriptions first, so nothing published during the catch-up below is missed.
+    let mut subs = Vec::new();
+    {
+        let (tx, dropped) = (tx.clone(), dropped.clone());
+        subs.push(
+            session
+                .declare_subscriber(&snap_key)
+                .callback(move |s| {
+                    let key = s.key_expr().as_str();
+                    match mcp_bus::samples::snapshot(key, &s.payload().to_bytes()) {
+                        Ok(snap) => {
+                            let _ = tx.send(Event::Snapshot(Arc::new(snap)));
+                        }
+                        Err(e) => dropped.drop_msg(key, e),
+                    }
+                })
+                .wait()
+                .map_err(|e| op_err("subscribe", &snap_key, e))?,
+        );
+    }
+    {
+        let (tx, dropped) = (tx.clone(), dropped.clone());
+        subs.push(
+            session
+                .declare_subscriber(&claim_key)
+                .callback(
+                    move |s| match codec::decode::<EvalClaim>(&s.payload().to_bytes()) {
+                        Ok(c) => {
+                            let _ = tx.send(Event::Claim(c));
+                        }
+                        Err(e) => dropped.drop_msg(s.key_expr().as_str(), e),
+                    },
+                )
+                .wait()
+                .map_err(|e| op_err("subscribe", &claim_key, e))?,
+        );
+    }
+    {
+        let (tx, dropped) = (tx.clone(), dropped.clone());
+        subs.push(
+            session
+                .declare_subscriber(&result_key)
+                .callback(move |s| {
+                    let key = s.key_expr().as_str();
+                    match mcp_bus::samples::eval_result(key, &s.payload().to_bytes()) {
+                        Ok(r) => {
+                            let _ = tx.send(Event::Result(r));
+                        }
+                        Err(e) => dropped.drop_msg(key, e),
+                    }
+                })
+                .wait()
+                .map_err(|e| op_err("subscribe", &result_key, e))?,
+        );
+    }
+    let _alive_sub = {
+        let tx = tx.clone();
+        session
+            .liveliness()
+            .declare_subscriber(&alive_key)
+            .history(true)
+            .callback(move |s| {
+                let Some(id) = s
+                    .key_expr()
+                    .as_str()
+                    .rsplit('/')
+                    .next()
+                    .and_then(|n| Id::new(n).ok())
+                else {
+                    return;
+                };
+                let _ = tx.send(match s.kind() {
+                    SampleKind::Put => Event::Alive(id),
+                    SampleKind::Delete => Event::Gone(id),
+                });
+            })
+            .wait()
+            .map_err(|e| op_err("liveliness subscribe", &alive_key, e))?
+    };
+    let mut queryables = Vec::new();
+    for (key, is_claim) in [(&claim_key, true), (&result_key, false)] {
+        let tx = tx.clone();
+        queryables.push(
+            session
+                .declare_queryable(key)
+                .callback(move |q| {
+                    let _ = tx.send(if is_claim {
+                        Event::ClaimQuery(q)
+                    } else {
+                        Event::ResultQuery(q)
+                    });
+                })
+                .wait()
+                .map_err(|e| op_err("declare_queryable", key, e))?,
+        );
+    }
+    let token = mcp_bus::declare_alive(&session, NodeRole::Evaluator, &me)?;
+
+    // Catch up: what others already claimed and evaluated, then the snapshots in the stores.
+    let mut ledger = Ledger::new(me.clone());
+    let wait = Duration::from_millis(cfg.catch_up_timeout_ms);
+    for (key, bytes) in query_remote(&session, &result_key, wait)? {
+        match mcp_bus::samples::eval_result(&key, &bytes) {
+            Ok(r) => {
+                ledger.on_result(r);
+            }
+            Err(e) => dropped.drop_msg(&key, e),
+        }
+    }
+    for (key, bytes) in query_remote(&session, &claim_key, wait)? {
+        match codec::decode::<EvalClaim>(&bytes) {
+            Ok(c) => ledger.on_claim(&c),
+            Err(e) => dropped.drop_msg(&key, e),
+        }
+    }
+    let fetched = mcp_bus::fetch_snapshots_matching(&session, &snap_key, wait)?;
+    let caught_up = fetched
+        .iter()
+        .filter(|s| ledger.on_snapshot(Arc::new((*s).clone())))
+        .count();
+    tracing::info!(evaluator = %me, runs = %run_part, caught_up, "evaluator ready");
+
+    // The evaluation thread.
+    let (job_tx, job_rx) = mpsc::channel::<Job>();
+    let abort = Arc::new(AtomicBool::new(false));
+    let worker = {
+        let (tx, cfg, abort) = (tx.clone(), cfg.clone(), abort.clone());
+        std::thread::Builder::new()
+            .name("evaluate".into())
+            .spawn(move || evaluation_thread(&cfg, &bridge, &job_rx, &tx, &abort))
+            .map_err(|e| op_err("spawn", "evaluate", e))?
+    };
+    drop(tx);
+
+    let mut node = Control {
+        cfg,
+        session: &session,
+        ledger,
+        job_tx: Some(job_tx),
+        proposal: None,
+        current: None,
+        summary: NodeSummary::default(),
+    };
+    let outcome = node.control_loop(&rx, &stop);
+    // Hand back what we hold, so another evaluator takes it at once.
+    abort.store(true, Ordering::SeqCst);
+    node.release_all();
+    node.job_tx = None;
+    let mut summary = std::mem::take(&mut node.summary);
+    summary.dropped_messages = dropped.count();
+    drop(node);
+    let _ = worker.join();
+    drop(token);
+    drop(queryables);
+    drop(subs);
+    session.close().wait().map_err(|e| op_err("close", "", e))?;
+    outcome.map(|()| summary)
+}
+
+/// A query answered by everybody but this session (its own queryables are not serving yet).
+fn query_remote(
+    session: &zenoh::Session,
+    key: &str,
+    timeout: Duration,
+) -> Result<Vec<(String, Vec<u8>)>> {
+    let replies = session
+        .get(key)
+        .allowed_destination(zenoh::sample::Locality::Remote)
+        .consolidation(ConsolidationMode::None)
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| op_err("get", key, e))?;
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        if let Ok(s) = reply.result() {
+            out.push((
+                s.key_expr().to_string(),
+                s.payload().to_bytes().into_owned(),
+            ));
+        }
+    }
+    Ok(out)
+}
+
+struct Control<'a> {
+    cfg: &'a EvaluatorConfig,
+    session: &'a zenoh::Session,
+    ledger: Ledger,
+    job_tx: Option<Sender<Job>>,
+    /// A proposal waiting for its claim window to pass.
+    proposal: Option<(Key, Instant)>,
+    /// The snapshot being evaluated.
+    current: Option<Key>,
+    summary: NodeSummary,
+}
+
+impl Control<'_> {
+    fn publish_claim(&self, c: &EvalClaim) {
+        let key = keys::eval_claim(&c.run_id, Some(c.step));
+        match codec::encode(c) {
+            Ok(bytes) => {
+                if let Err(e) = put_reliable(self.session, &key, bytes) {
+                    tracing::warn!("publishing claim: {e}");
+                }
+            }
+            Err(e) => tracing::warn!("encoding claim: {e}"),
+        }
+    }
+
+    fn control_loop(&mut self, rx: &Receiver<Event>, stop: &AtomicBool) -> Result<()> {
+        let window = Duration::from_millis(self.cfg.claim_window_ms);
+        let mut last_beat = Instant::now() - Duration::from_secs(3600);
+        loop {
+            if stop.load(Ordering::SeqCst) {
+                tracing::info!("shutting down");
+                return Ok(());
+            }
+            if self
+                .cfg
+                .exit_after
+                .is_some_and(|n| self.summary.evaluated.len() >= n)
+                && self.current.is_none()
+            {
+                return Ok(());
+            }
+            match rx.recv_timeout(Duration::from_millis(25)) {
+                Ok(ev) => self.handle(ev)?,
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => {
+                    return Err(EvaluatorError::Mismatch("evaluation thread ended".into()));
+                }
+            }
+            if let Some((key, at)) = self.proposal.clone()
+                && at.elapsed() >= window
+            {
+                self.proposal = None;
+                let (decision, claim) = self.ledger.settle(&key, unix_ms());
+                self.publish_claim(&claim);
+                match decision {
+                    Settle::Start => self.start(key),
+                    Settle::Yield { to } => {
+                        tracing::debug!(run = %key.0, step = key.1, ?to, "yielded snapshot");
+                    }
+                }
+            }
+            if self.current.is_none()
+                && self.proposal.is_none()
+                && let Some(key) = self.ledger.next_open()
+            {
+                let c = self.ledger.propose(&key, unix_ms());
+                self.publish_claim(&c);
+                self.proposal = Some((key, Instant::now()));
+            }
+            if last_beat.elapsed() >= Duration::from_secs(2) {
+                last_beat = Instant::now();
+                self.heartbeat();
+            }
+        }
+    }
+
+    fn start(&mut self, key: Key) {
+        let Some(snapshot) = self.ledger.snapshot(&key) else {
+            return;
+        };
+        tracing::info!(run = %key.0, step = key.1, "evaluating");
+        let job = Job {
+            key: key.clone(),
+            snapshot,
+            started_unix_ms: unix_ms(),
+        };
+        if self.job_tx.as_ref().is_some_and(|t| t.send(job).is_ok()) {
+            self.current = Some(key);
+        }
+    }
+
+    fn handle(&mut self, ev: Event) -> Result<()> {
+        match ev {
+            Event::Snapshot(s) => {
+                let (run, step) = (s.run_id.clone(), s.step);
+                if self.ledger.on_snapshot(s) {
+                    tracing::debug!(%run, step, "new scheduled snapshot");
+                }
+            }
+            Event::Claim(c) => {
+                if c.evaluator_id != *self.ledger.me()
+                    && self.current.as_ref() == Some(&(c.run_id.clone(), c.step))
+                    && c.kind == mcp_proto::msg::ClaimKind::Started
+                {
+                    tracing::warn!(run = %c.run_id, step = c.step, other = %c.evaluator_id, "another evaluator started the snapshot this one is evaluating (claims crossed)");
+                }
+                self.ledger.on_claim(&c);
+            }
+            Event::Result(r) => {
+                self.ledger.on_result(r);
+            }
+            Event::Alive(id) => self.ledger.on_alive(id),
+            Event::Gone(id) => {
+                let freed = self.ledger.on_gone(&id);
+                if !freed.is_empty() {
+                    tracing::warn!(evaluator = %id, snapshots = ?freed, "evaluator gone; its snapshots are open again");
+                }
+            }
+            Event::ClaimQuery(q) => {
+                for c in self.ledger.my_claims(unix_ms()) {
+                    let key = keys::eval_claim(&c.run_id, Some(c.step));
+                    reply_if_matching(&q, &key, codec::encode(&c));
+                }
+            }
+            Event::ResultQuery(q) => {
+                for r in self.ledger.results() {
+                    let key = keys::eval_result(&r.run_id, Some(r.step));
+                    reply_if_matching(&q, &key, codec::encode_json(r));
+                }
+            }
+            Event::Done {
+                key,
+                started_unix_ms,
+                outcome,
+            } => self.finish(key, started_unix_ms, outcome)?,
+        }
+        Ok(())
+    }
+
+    fn finish(
+        &mut self,
+        key: Key,
+        started_unix_ms: u64,
+        outcome: std::result::Result<EvalOutcome, String>,
+    ) -> Result<()> {
+        self.current = None;
+        let snap_ms = self.ledger.snapshot(&key).map_or(0, |s| s.created_unix_ms);
+        match outcome {
+            Ok(o) => {
+                let r = EvalResult {
+                    run_id: key.0.clone(),
+                    step: key.1,
+                    protocol: self.cfg.protocol,
+                    episodes: o.episodes,
+                    success_rate: o.success_rate,
+                    mean_return: o.mean_return,
+                    episode_lengths: o.episode_lengths.clone(),
+                    wall_s: o.wall_s,
+                    evaluator_id: self.ledger.me().clone(),
+                    seed: self.cfg.seed,
+                    snapshot_unix_ms: snap_ms,
+                    started_unix_ms,
+                };
+                let bytes = codec::encode_json(&r)?;
+                put_reliable(self.session, &keys::eval_result(&key.0, Some(key.1)), bytes)?;
+                println!(
+                    "{} step {:>7}: success {:5.1} %  return {:8.1}  length {:5.1}  ({} episodes, {:.1} s{})",
+                    key.0,
+                    key.1,
+                    100.0 * o.success_rate,
+                    o.mean_return,
+                    o.mean_length,
+                    o.episodes,
+                    o.wall_s,
+                    if o.worker_restarts > 0 {
+                        format!(", {} worker restarts", o.worker_restarts)
+                    } else {
+                        String::new()
+                    }
+                );
+                self.ledger.on_result(r);
+                self.summary.evaluated.push(key);
+            }
+            Err(why) => {
+                tracing::error!(run = %key.0, step = key.1, "cannot evaluate: {why}; releasing it");
+                self.ledger.mark_unusable(&key, why);
+                let c = self.ledger.release(&key, unix_ms());
+                self.publish_claim(&c);
+            }
+        }
+        Ok(())
+    }
+
+    /// Releases the proposal and the current evaluation (on shutdown).
+    fn release_all(&mut self) {
+        for key in [self.proposal.take().map(|p| p.0), self.current.take()]
+            .into_iter()
+            .flatten()
+        {
+            let c = self.ledger.release(&key, unix_ms());
+            self.publish_claim(&c);
+            tracing::info!(run = %key.0, step = key.1, "released on shutdown");
+        }
+    }
+
+    fn heartbeat(&self) {
+        let status = match &self.current {
+            Some((run, step)) => format!("evaluating {run}@{step}"),
+            None => format!("idle, {} pending", self.ledger.pending()),
+        };
+        let hb = Heartbeat {
+            node_id: self.ledger.me().clone(),
+            role: NodeRole::Evaluator,
+            pid: std::process::id(),
+            host: mcp_bus::host_name(),
+            unix_ms: unix_ms(),
+            status,
+        };
+        if let Ok(bytes) = codec::encode_json(&hb) {
+            let _ = self.session.put(keys::heartbeat(&hb.node_id), bytes).wait();
+        }
+    }
+}
+
+fn reply_if_matching(
+    q: &Query,
+    key: &str,
+    bytes: std::result::Result<Vec<u8>, mcp_proto::ProtoError>,
+) {
+    let Ok(ke) = zenoh::key_expr::KeyExpr::try_from(key.to_owned()) else {
+        return;
+    };
+    if !q.key_expr().intersects(&ke) {
+        return;
+    }
+    match bytes {
+        Ok(b) => {
+            if let Err(e) = q.reply(ke, b).wait() {
+                tracing::warn!(%key, "query reply failed: {e}");
+            }
+        }
+        Err(e) => tracing::warn!(%key, "encoding a reply: {e}"),
+    }
+}
+
+/// Owns the env pool (one task at a time) and evaluates the jobs it is sent.
+fn evaluation_thread(
+    cfg: &EvaluatorConfig,
+    bridge: &BridgeConfig,
+    jobs: &Receiver<Job>,
+    tx: &Sender<Event>,
+    abort: &AtomicBool,
+) {
+    let device = inference_device();
+    let mut pool: Option<(String, EnvPool)> = None;
+    while let Ok(job) = jobs.recv() {
+        let outcome = (|| -> std::result::Result<EvalOutcome, String> {
+            let snap = &job.snapshot;
+            let actor = Actor::from_snapshot(snap, &device).map_err(|e| e.to_string())?;
+            if pool.as_ref().is_none_or(|(task, _)| *task != snap.task) {
+                pool = None; // stop the old task's workers first
+                let p = EnvPool::spawn(bridge, &snap.task, cfg.workers, cfg.envs_per_worker)
+                    .map_err(|e| e.to_string())?;
+                pool = Some((snap.task.clone(), p));
+            }
+            let Some((_, p)) = pool.as_mut() else {
+                return Err("no env pool".into());
+            };
+            evaluate_resilient(
+                p,
+                &actor,
+                cfg.protocol,
+                cfg.episodes(),
+                cfg.seed,
+                snap.step,
+                cfg.max_worker_restarts,
+                abort,
+            )
+            .map_err(|e| e.to_string())
+        })();
+        if abort.load(Ordering::SeqCst) {
+            break;
+        }
+        if outcome.is_err() {
+            pool = None; // a failed task or pool is rebuilt for the next job
+        }
+        let _ = tx.send(Event::Done {
+            key: job.key,
+            started_unix_ms: job.started_unix_ms,
+            outcome,
+        });
+    }
+}

@@ -1,0 +1,114 @@
+//! Learning curves as PNG (success rate against gradient steps, one line per run), drawn
+//! with plotters and the bundled DejaVu Sans font, so no system font library is needed.
+
+use std::path::Path;
+use std::sync::Once;
+
+use plotters::prelude::*;
+
+use crate::RecorderError;
+
+static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+static REGISTER: Once = Once::new();
+
+fn register_font() {
+    REGISTER.call_once(|| {
+        if plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).is_err() {
+            tracing::warn!("could not register the bundled font; plots will have no text");
+        }
+    });
+}
+
+/// One line of a plot.
+#[derive(Debug, Clone)]
+pub struct Series {
+    pub label: String,
+    /// (step, success rate in [0, 1]).
+    pub points: Vec<(u64, f64)>,
+}
+
+fn err(e: impl std::fmt::Display) -> RecorderError {
+    RecorderError::Plot(e.to_string())
+}
+
+/// Draws success rate (%) against steps for every series into a PNG at `path`.
+pub fn learning_curves(path: &Path, title: &str, series: &[Series]) -> Result<(), RecorderError> {
+    register_font();
+    let max_step = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| p.0))
+        .max()
+        .unwrap_or(1)
+        .max(1);
+    // Written beside the target and renamed over it, so a reader never sees half a PNG; the
+    // image encoder picks the format from the extension, hence `.tmp.png`.
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (900, 540)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(15)
+            .x_label_area_size(45)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0u64..max_step, 0f64..100f64)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("gradient steps")
+            .y_desc("success rate (%)")
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(err)?;
+        for (i, s) in series.iter().enumerate() {
+            let color = Palette99::pick(i).to_rgba();
+            let pts: Vec<(u64, f64)> = s.points.iter().map(|&(x, y)| (x, 100.0 * y)).collect();
+            chart
+                .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+                .map_err(err)?
+                .label(s.label.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+            chart
+                .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, color.filled())))
+                .map_err(err)?;
+        }
+        if series.len() > 1 || series.iter().any(|s| !s.label.is_empty()) {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .position(SeriesLabelPosition::LowerRight)
+                .draw()
+                .map_err(err)?;
+        }
+        root.present().map_err(err)?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| RecorderError::Io {
+        path: path.to_owned(),
+        source: e,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn writes_a_png_with_the_curve() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("curve.png");
+        let s = Series {
+            label: "run-a".into(),
+            points: vec![(0, 0.0), (5000, 0.4), (10_000, 0.9)],
+        };
+        learning_curves(&path, "drawer-open", &[s]).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+        // An empty plot (no evaluations yet) is still a valid image.
+        learning_curves(&path, "empty", &[]).unwrap();
+        assert!(!path.with_extension("tmp.png").exists());
+    }
+}

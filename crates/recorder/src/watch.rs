@@ -1,0 +1,291 @@
+//! `mcp watch`: a compact live table of runs (phase, step, steps/s, losses, latest and best
+//! success, which evaluator is doing what), redrawn in place on a terminal; one line per
+//! event when the output is not a terminal; or every message as a JSON line with `--json`.
+
+use std::collections::BTreeMap;
+use std::io::{IsTerminal, Write};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, RecvTimeoutError};
+use std::time::{Duration, Instant};
+
+use mcp_proto::codec;
+use mcp_proto::keys::{self, Id, NodeRole};
+use mcp_proto::msg::{EvalResult, Heartbeat, TrainingMetrics};
+use zenoh::Wait;
+
+use crate::view::{RunView, Views};
+use crate::{RecorderError, Result, decode_eval, decode_metrics};
+
+#[derive(Debug, Clone)]
+pub struct WatchConfig {
+    pub router: String,
+    /// Watch one run; `None`: every run.
+    pub run: Option<Id>,
+    /// Print every message as a JSON line instead of the table.
+    pub json: bool,
+    /// Exit once every watched run is complete (training done, every snapshot evaluated).
+    pub until_complete: bool,
+    /// Give up after this long (exit status says whether the runs completed).
+    pub timeout: Option<Duration>,
+}
+
+enum Event {
+    Metrics(TrainingMetrics, Vec<u8>),
+    Eval(EvalResult, Vec<u8>),
+    Beat(Heartbeat),
+}
+
+/// What watching ended with.
+#[derive(Debug)]
+pub struct WatchEnd {
+    pub views: Views,
+    /// Every watched run completed (only meaningful with `until_complete`).
+    pub complete: bool,
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1}%", 100.0 * x)
+}
+
+/// The names of the values shown in the table: MCP's key losses when present, else the
+/// first four (baselines name theirs differently).
+fn shown_values(m: &TrainingMetrics) -> Vec<(String, f64)> {
+    let preferred = ["q_model", "bc", "e1", "e2"];
+    let mut out: Vec<(String, f64)> = preferred
+        .iter()
+        .filter_map(|k| m.values.get(*k).map(|v| ((*k).to_owned(), *v)))
+        .collect();
+    if out.is_empty() {
+        out = m
+            .values
+            .iter()
+            .take(4)
+            .map(|(k, v)| (k.clone(), *v))
+            .collect();
+    }
+    out
+}
+
+/// The table's lines for the current state.
+pub fn table(views: &Views, beats: &BTreeMap<Id, Heartbeat>) -> Vec<String> {
+    let mut lines = vec![format!(
+        "{:<28} {:<12} {:>15} {:>8} {:>6} {:>8} {:>8}  {}",
+        "run", "phase", "step", "steps/s", "evals", "latest", "best", "losses"
+    )];
+    for (id, v) in &views.runs {
+        let (phase, step, sps, vals) = match &v.metrics {
+            Some(m) => (
+                m.phase.clone(),
+                format!("{}/{}", m.step, m.total_steps),
+                format!("{:.1}", m.steps_per_s),
+                shown_values(m)
+                    .iter()
+                    .map(|(k, x)| format!("{k} {x:.3}"))
+                    .collect::<Vec<_>>()
+                    .join("  "),
+            ),
+            None => ("?".into(), "?".into(), "-".into(), String::new()),
+        };
+        let latest = v.latest().map_or("-".into(), |r| {
+            format!("{}@{}", pct(r.success_rate), r.step)
+        });
+        let best = v.best().map_or("-".into(), |r| pct(r.success_rate));
+        let evals = match v.missing_evals() {
+            Some(missing) => format!("{}/{}", v.evals.len(), v.evals.len() + missing.len()),
+            None => v.evals.len().to_string(),
+        };
+        lines.push(format!(
+            "{:<28} {:<12} {:>15} {:>8} {:>6} {:>8} {:>8}  {}",
+            id.as_str(),
+            phase,
+            step,
+            sps,
+            evals,
+            latest,
+            best,
+            vals
+        ));
+    }
+    let now = mcp_bus::unix_ms();
+    for (id, b) in beats {
+        if now.saturating_sub(b.unix_ms) < 10_000 {
+            lines.push(format!("  {} {id}: {}", b.role.as_str(), b.status));
+        }
+    }
+    lines
+}
+
+fn one_line(ev: &Event) -> Option<String> {
+    match ev {
+        Event::Eval(r, _) => Some(format!(
+            "{} step {:>7}: success {:>6} (return {:.1}, {} episodes, by {})",
+            r.run_id,
+            r.step,
+            pct(r.success_rate),
+            r.mean_return,
+            r.episodes,
+            r.evaluator_id
+        )),
+        Event::Metrics(m, _) if m.phase == "done" => Some(format!(
+            "{}: training done ({} steps, {:.1} steps/s)",
+            m.run_id, m.total_steps, m.steps_per_s
+        )),
+        _ => None,
+    }
+}
+
+/// Watches until `stop`, the timeout, or (with `until_complete`) completion.
+pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> Result<WatchEnd> {
+    let session = mcp_bus::open_client(&cfg.router)?;
+    let part = cfg.run.as_ref().map_or("*".to_owned(), |r| r.to_string());
+    let root = keys::root();
+    let metrics_key = format!("{root}/run/{part}/metrics");
+    let eval_key = format!("{root}/run/{part}/eval/*");
+    let beat_key = format!("{root}/node/*/heartbeat");
+    let (tx, rx) = mpsc::channel::<Event>();
+    let op = |op: &'static str, key: &str, e: zenoh::Error| {
+        RecorderError::Bus(mcp_bus::BusError::Op {
+            op,
+            key: key.to_owned(),
+            problem: e.to_string(),
+        })
+    };
+    let mut subs = Vec::new();
+    for (key, kind) in [(&metrics_key, 0u8), (&eval_key, 1), (&beat_key, 2)] {
+        let tx = tx.clone();
+        subs.push(
+            session
+                .declare_subscriber(key)
+                .callback(move |s| {
+                    let k = s.key_expr().as_str();
+                    let bytes = s.payload().to_bytes().into_owned();
+                    let ev = match kind {
+                        0 => decode_metrics(k, &bytes).map(|m| Event::Metrics(m, bytes)),
+                        1 => decode_eval(k, &bytes).map(|r| Event::Eval(r, bytes)),
+                        _ => codec::decode_json::<Heartbeat>(&bytes)
+                            .map(Event::Beat)
+                            .map_err(|e| e.to_string()),
+                    };
+                    match ev {
+                        Ok(ev) => {
+                            let _ = tx.send(ev);
+                        }
+                        Err(e) => tracing::debug!(key = %k, "ignoring message: {e}"),
+                    }
+                })
+                .wait()
+                .map_err(|e| op("subscribe", key, e))?,
+        );
+    }
+    let _token = mcp_bus::declare_alive(
+        &session,
+        NodeRole::Watcher,
+        &mcp_bus::default_node_id("watch"),
+    )?;
+    // History: results already published (answered by the recorder and the evaluators).
+    if let Ok(replies) = session
+        .get(&eval_key)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(Duration::from_secs(2))
+        .wait()
+    {
+        while let Ok(reply) = replies.recv() {
+            if let Ok(s) = reply.result() {
+                let bytes = s.payload().to_bytes().into_owned();
+                if let Ok(r) = decode_eval(s.key_expr().as_str(), &bytes) {
+                    let _ = tx.send(Event::Eval(r, bytes));
+                }
+            }
+        }
+    }
+    drop(tx);
+
+    let tty = !cfg.json && std::io::stdout().is_terminal();
+    let t0 = Instant::now();
+    let mut views = Views::default();
+    let mut beats: BTreeMap<Id, Heartbeat> = BTreeMap::new();
+    let mut drawn = 0usize;
+    let mut last_draw = Instant::now() - Duration::from_secs(60);
+    let mut last_progress = Instant::now();
+    let w = |out: &mut dyn Write, s: &str| -> Result<()> {
+        writeln!(out, "{s}").map_err(|e| RecorderError::Io {
+            path: "<stdout>".into(),
+            source: e,
+        })
+    };
+    let complete = loop {
+        let done = !views.runs.is_empty()
+            && views.runs.values().all(RunView::is_complete)
+            && cfg.run.as_ref().is_none_or(|r| views.runs.contains_key(r));
+        if cfg.until_complete && done {
+            break true;
+        }
+        if stop.load(Ordering::SeqCst) || cfg.timeout.is_some_and(|t| t0.elapsed() >= t) {
+            break done;
+        }
+        let ev = match rx.recv_timeout(Duration::from_millis(200)) {
+            Ok(ev) => Some(ev),
+            Err(RecvTimeoutError::Timeout) => None,
+            Err(RecvTimeoutError::Disconnected) => break done,
+        };
+        if let Some(ev) = ev {
+            if cfg.json {
+                let bytes = match &ev {
+                    Event::Metrics(_, b) | Event::Eval(_, b) => Some(b.clone()),
+                    Event::Beat(_) => None,
+                };
+                if let Some(b) = bytes {
+                    w(out, &String::from_utf8_lossy(&b))?;
+                }
+            } else if !tty && let Some(line) = one_line(&ev) {
+                w(out, &line)?;
+            }
+            match ev {
+                Event::Metrics(m, _) => views.run(&m.run_id.clone()).set_metrics(m),
+                Event::Eval(r, _) => {
+                    views.run(&r.run_id.clone()).add_eval(r);
+                }
+                Event::Beat(b) => {
+                    beats.insert(b.node_id.clone(), b);
+                }
+            }
+        }
+        if tty && last_draw.elapsed() >= Duration::from_millis(500) {
+            last_draw = Instant::now();
+            let lines = table(&views, &beats);
+            let mut s = String::new();
+            if drawn > 0 {
+                s.push_str(&format!("\x1b[{drawn}A\x1b[J"));
+            }
+            s.push_str(&lines.join("\n"));
+            w(out, &s)?;
+            drawn = lines.len();
+        } else if !tty && !cfg.json && last_progress.elapsed() >= Duration::from_secs(30) {
+            last_progress = Instant::now();
+            for v in views.runs.values() {
+                if let Some(m) = &v.metrics {
+                    w(
+                        out,
+                        &format!(
+                            "{}: {} step {}/{} ({:.1} steps/s)",
+                            m.run_id, m.phase, m.step, m.total_steps, m.steps_per_s
+                        ),
+                    )?;
+                }
+            }
+        }
+    };
+    if tty {
+        let lines = table(&views, &beats);
+        let mut s = String::new();
+        if drawn > 0 {
+            s.push_str(&format!("\x1b[{drawn}A\x1b[J"));
+        }
+        s.push_str(&lines.join("\n"));
+        w(out, &s)?;
+    }
+    drop(subs);
+    let _ = session.close().wait();
+    Ok(WatchEnd { views, complete })
+}
