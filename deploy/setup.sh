@@ -32,7 +32,7 @@ want=$(sha256sum "$REQ" | cut -d' ' -f1)
 if [ "$(cat "$STAMP" 2>/dev/null || true)" != "$want" ]; then
     echo "==> installing pinned Python packages ($REQ)"
     .venv/bin/python -m pip install --quiet --disable-pip-version-check -r "$REQ"
-    .venv/bin/python -c 'import metaworld, mujoco, gymnasium, h5py, packaging, numpy'
+    .venv/bin/python -c 'import metaworld, mujoco, gymnasium, h5py, packaging, numpy, zenoh'
     echo "$want" > "$STAMP"
 fi
 # Make `python -m mcp_sim.*` importable from the venv wherever it runs.
