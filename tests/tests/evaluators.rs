@@ -198,6 +198,21 @@ fn two_evaluators_evaluate_each_snapshot_once_through_kill_and_garbage() {
             ),
         );
     }
+    let watch_log = dir.join("watch.log");
+    let mut watch = Proc::spawn(
+        &[
+            "watch",
+            "--router",
+            &endpoint,
+            "--run",
+            run.as_str(),
+            "--json",
+            "--until-complete",
+            "--timeout-s",
+            "500",
+        ],
+        &watch_log,
+    );
     std::thread::sleep(Duration::from_secs(2));
     publish_garbage(&session, &run);
     // Schedule: snapshots at 0, 20, 40, 60, 80.
@@ -294,6 +309,22 @@ fn two_evaluators_evaluate_each_snapshot_once_through_kill_and_garbage() {
     );
     let rec_log = std::fs::read_to_string(dir.join("recorder.log")).unwrap();
     assert!(rec_log.contains("run evals-test complete"), "{rec_log}");
+
+    // `mcp watch --json --until-complete` saw the run complete and printed every result.
+    let st = watch
+        .wait_exit(Duration::from_secs(30))
+        .expect("watch did not see the run complete");
+    assert!(st.success(), "watch exit {st}");
+    let printed: Vec<EvalResult> = std::fs::read_to_string(&watch_log)
+        .unwrap()
+        .lines()
+        .filter(|l| l.starts_with('{') && l.contains("\"kind\":\"eval_result\""))
+        .map(|l| codec::decode_json(l.as_bytes()).unwrap())
+        .collect();
+    let mut printed_steps: Vec<u64> = printed.iter().map(|r| r.step).collect();
+    printed_steps.sort_unstable();
+    printed_steps.dedup();
+    assert_eq!(printed_steps, schedule);
 
     // SIGTERM: the survivor and the recorder shut down cleanly.
     surv.signal("TERM");

@@ -2,6 +2,7 @@
 
 mod bench;
 mod data;
+mod eval_bench;
 mod evaluate;
 mod learner_bench;
 mod nodes;
@@ -60,6 +61,8 @@ enum Command {
     Watch(nodes::WatchArgs),
     /// Learning curves of recorded runs as a PNG.
     Plot(nodes::PlotArgs),
+    /// Benchmark evaluation episodes/s with 1 vs 2 evaluator nodes and snapshot→evaluation latency.
+    BenchEval(eval_bench::BenchEvalArgs),
     /// Score runs from their evaluations (mean of the last 5) and write the result file.
     Summarize(summarize::SummarizeArgs),
 }
@@ -91,8 +94,11 @@ fn router(a: RouterArgs) -> Result<()> {
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+                tracing_subscriber::EnvFilter::new(
+                    "info,zenoh=warn,zenoh::net::routing::dispatcher::queries=error",
+                )
+            }),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -108,6 +114,7 @@ fn main() -> Result<()> {
         Command::Recorder(a) => nodes::recorder(a),
         Command::Watch(a) => nodes::watch(a),
         Command::Plot(a) => nodes::plot(a),
+        Command::BenchEval(a) => eval_bench::bench_eval(a),
         Command::Bc(a) => train::bc(a),
         Command::Router(a) => router(a),
         Command::BenchLearner(a) => learner_bench::bench_learner(a),

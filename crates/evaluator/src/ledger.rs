@@ -5,7 +5,8 @@
 //! A snapshot is *open* while it has no result and no claim by a live evaluator.
 //!
 //! 1. An idle evaluator takes the oldest open snapshot and publishes `Propose`.
-//! 2. After the claim window (a few hundred ms, well above the bus latency) it *settles*:
+//! 2. After the claim window (a few hundred ms, well above the bus latency; no wait when no
+//!    other evaluator is alive) it *settles*:
 //!    among the live claimants a `Started` claim wins; among proposals the lowest
 //!    [`rank`] wins. The winner publishes `Started` and evaluates; the others publish
 //!    `Release` and pick something else. Everyone computes the same winner from the same
@@ -85,6 +86,12 @@ impl Ledger {
 
     pub fn me(&self) -> &Id {
         &self.me
+    }
+
+    /// Other evaluators known to be alive. With none, a proposal has nobody to compete
+    /// with and can settle at once.
+    pub fn peers(&self) -> usize {
+        self.alive.iter().filter(|id| **id != self.me).count()
     }
 
     fn is_live(&self, id: &Id) -> bool {

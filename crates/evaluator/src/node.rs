@@ -332,7 +332,7 @@ impl Control<'_> {
                 }
             }
             if let Some((key, at)) = self.proposal.clone()
-                && at.elapsed() >= window
+                && (at.elapsed() >= window || self.ledger.peers() == 0)
             {
                 self.proposal = None;
                 let (decision, claim) = self.ledger.settle(&key, unix_ms());

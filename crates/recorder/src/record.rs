@@ -277,6 +277,18 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
 
     let mut views = Views::default();
     let mut files: BTreeMap<Id, RunFiles> = BTreeMap::new();
+    // Runs recorded before (a restarted recorder, a resumed run) are loaded now, so that the
+    // results they hold are answered to evaluators from the start.
+    let known: Vec<Id> = match &cfg.run {
+        Some(r) => vec![r.clone()],
+        None => std::fs::read_dir(&cfg.dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.path().join("evals.jsonl").exists())
+            .filter_map(|e| Id::new(e.file_name().to_string_lossy().into_owned()).ok())
+            .collect(),
+    };
     let plot_every = Duration::from_secs_f64(cfg.plot_every_s.max(0.0));
     let open = |run: &Id, files: &mut BTreeMap<Id, RunFiles>, views: &mut Views| -> Result<()> {
         if !files.contains_key(run) {
@@ -290,6 +302,9 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
         }
         Ok(())
     };
+    for run in &known {
+        open(run, &mut files, &mut views)?;
+    }
     loop {
         if stop.load(Ordering::SeqCst) {
             break;

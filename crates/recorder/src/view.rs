@@ -100,3 +100,74 @@ impl Views {
         self.runs.entry(id.clone()).or_default()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mcp_proto::msg::EvalProtocol;
+
+    fn id(s: &str) -> Id {
+        Id::new(s).unwrap()
+    }
+
+    fn metrics(step: u64, phase: &str) -> TrainingMetrics {
+        TrainingMetrics {
+            run_id: id("r"),
+            step,
+            total_steps: 300,
+            phase: phase.into(),
+            steps_per_s: 1.0,
+            wall_s: 1.0,
+            snapshot_every: 100,
+            values: BTreeMap::new(),
+        }
+    }
+
+    fn eval(step: u64, rate: f64, by: &str) -> EvalResult {
+        EvalResult {
+            run_id: id("r"),
+            step,
+            protocol: EvalProtocol::Authors,
+            episodes: 1,
+            success_rate: rate,
+            mean_return: 0.0,
+            episode_lengths: vec![1],
+            wall_s: 0.0,
+            evaluator_id: id(by),
+            seed: 0,
+            snapshot_unix_ms: 0,
+            started_unix_ms: 0,
+        }
+    }
+
+    #[test]
+    fn completion_needs_done_training_and_every_scheduled_evaluation() {
+        let mut v = RunView::default();
+        assert!(!v.is_complete());
+        v.set_metrics(metrics(150, "mcp"));
+        for s in [0, 100, 200, 300] {
+            assert!(v.add_eval(eval(s, s as f64 / 300.0, "a")));
+        }
+        assert!(!v.is_complete(), "training not done yet");
+        v.set_metrics(metrics(300, "done"));
+        assert!(v.is_complete());
+        // A late "mcp" metrics message (reordered) does not undo "done".
+        v.set_metrics(metrics(299, "mcp"));
+        assert!(v.is_done_training());
+        // Duplicates are counted, not kept: the first result stands.
+        assert!(!v.add_eval(eval(100, 0.0, "b")));
+        assert_eq!(v.duplicate_evals, 1);
+        assert_eq!(v.evals[&100].evaluator_id.as_str(), "a");
+        assert_eq!(v.best().unwrap().step, 300);
+        assert_eq!(v.score(2), Some((200.0 / 300.0 + 1.0) / 2.0));
+    }
+
+    #[test]
+    fn missing_evaluations_are_listed() {
+        let mut v = RunView::default();
+        assert_eq!(v.missing_evals(), None);
+        v.set_metrics(metrics(300, "done"));
+        v.add_eval(eval(100, 0.5, "a"));
+        assert_eq!(v.missing_evals(), Some(vec![0, 200, 300]));
+    }
+}
