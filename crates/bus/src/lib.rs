@@ -255,7 +255,8 @@ pub fn fetch_snapshots_matching(
                     tracing::warn!(key = %sample.key_expr(), "dropping undecodable snapshot reply: {e}")
                 }
             },
-            Err(e) => tracing::warn!("error reply to {key}: {e:?}"),
+            // Typically "Timeout": a peer busy with its own start-up did not answer in time.
+            Err(e) => tracing::debug!("error reply to {key}: {e:?}"),
         }
     }
     out.sort_by(|a, b| (&a.run_id, a.step).cmp(&(&b.run_id, b.step)));
@@ -277,15 +278,18 @@ pub fn put_reliable(session: &zenoh::Session, key: &str, payload: Vec<u8>) -> Re
         })
 }
 
-/// Ask every queryable matching `key` and collect the raw reply payloads (with their keys)
-/// until `timeout`.
-pub fn query_all(
+/// Ask every queryable matching `key` (other sessions only: this one's own queryables may
+/// not be serving yet) and collect every reply, unconsolidated, as (key, payload), until
+/// `timeout`.
+pub fn query_others(
     session: &zenoh::Session,
     key: &str,
     timeout: std::time::Duration,
 ) -> Result<Vec<(String, Vec<u8>)>> {
     let replies = session
         .get(key)
+        .allowed_destination(zenoh::sample::Locality::Remote)
+        .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(timeout)
         .wait()
         .map_err(|e| BusError::Op {
@@ -300,10 +304,29 @@ pub fn query_all(
                 sample.key_expr().to_string(),
                 sample.payload().to_bytes().into_owned(),
             )),
-            Err(e) => tracing::warn!("error reply to {key}: {e:?}"),
+            // Typically "Timeout": a peer busy with its own start-up did not answer in time.
+            Err(e) => tracing::debug!("error reply to {key}: {e:?}"),
         }
     }
     Ok(out)
+}
+
+/// Subscribe to `key` with a callback that gets each sample's key and payload. Keep the
+/// returned subscriber: dropping it unsubscribes.
+pub fn subscribe(
+    session: &zenoh::Session,
+    key: &str,
+    f: impl Fn(&str, Vec<u8>) + Send + Sync + 'static,
+) -> Result<zenoh::pubsub::Subscriber<()>> {
+    session
+        .declare_subscriber(key)
+        .callback(move |s| f(s.key_expr().as_str(), s.payload().to_bytes().into_owned()))
+        .wait()
+        .map_err(|e| BusError::Op {
+            op: "subscribe",
+            key: key.to_owned(),
+            problem: e.to_string(),
+        })
 }
 
 /// Declare this node's liveliness token `alive/{role}/{node}`; it vanishes when the token is

@@ -233,29 +233,27 @@ pub fn bench_eval(a: BenchEvalArgs) -> Result<()> {
         );
         fields.insert(format!("episodes_per_s_{n}"), json!(eps));
         fields.insert(format!("wall_s_{n}"), json!(wall));
-        {
-            // Latency with idle evaluators: one snapshot at a time, each waited for.
-            let mut lat = Vec::new();
-            for i in 0..a.latency_samples {
-                let step = 1_000_000 + i;
-                publisher.publish(&session, &run, step)?;
-                let r = wait_for(&rx, &run, step, limit)?;
-                lat.push(r.started_unix_ms.saturating_sub(r.snapshot_unix_ms) as f64);
-            }
-            lat.sort_by(f64::total_cmp);
-            let median = lat[lat.len() / 2];
-            println!(
-                "{n} evaluator(s), snapshot publish → evaluation start: median {median:.0} ms over {} snapshots (min {:.0}, max {:.0}; with a peer this includes the {} ms claim window)",
-                lat.len(),
-                lat[0],
-                lat[lat.len() - 1],
-                mcp_evaluator::EvaluatorConfig::default().claim_window_ms
-            );
+        // Latency with idle evaluators: one snapshot at a time, each waited for.
+        let mut lat = Vec::new();
+        for i in 0..a.latency_samples {
+            let step = 1_000_000 + i;
+            publisher.publish(&session, &run, step)?;
+            let r = wait_for(&rx, &run, step, limit)?;
+            lat.push(r.started_unix_ms.saturating_sub(r.snapshot_unix_ms) as f64);
+        }
+        lat.sort_by(f64::total_cmp);
+        let median = lat[lat.len() / 2];
+        println!(
+            "{n} evaluator(s), snapshot publish → evaluation start: median {median:.0} ms over {} snapshots (min {:.0}, max {:.0}; with a peer this includes the {} ms claim window)",
+            lat.len(),
+            lat[0],
+            lat[lat.len() - 1],
+            mcp_evaluator::EvaluatorConfig::default().claim_window_ms
+        );
+        fields.insert(format!("snapshot_to_eval_ms_{n}"), json!(median));
+        if n == 2 {
+            // The usual setup has several evaluators, so claims must settle.
             fields.insert("snapshot_to_eval_ms".into(), json!(median));
-            fields.insert(
-                "claim_window_ms".into(),
-                json!(mcp_evaluator::EvaluatorConfig::default().claim_window_ms),
-            );
         }
     }
     fields.insert(

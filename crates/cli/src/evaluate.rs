@@ -3,7 +3,7 @@
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use mcp_evaluator::rollout::evaluate_resilient;
+use mcp_evaluator::rollout::{EvalSpec, evaluate_resilient};
 use mcp_learner::device::inference_device;
 use mcp_learner::snapshot::Actor;
 use mcp_proto::msg::{EvalProtocol, PolicySnapshot};
@@ -97,7 +97,13 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         let Some(p) = pool.as_mut() else {
             bail!("no env pool")
         };
-        let r = evaluate_resilient(p, &actor, protocol, episodes, a.seed, snap.step, 3, &never)?;
+        let spec = EvalSpec {
+            protocol,
+            episodes,
+            seed: a.seed,
+            step: snap.step,
+        };
+        let r = evaluate_resilient(p, &actor, spec, 3, &never)?;
         println!(
             "step {:>7}: success {:5.1} %  return {:8.1}  length {:5.1}  ({} episodes, {:.1} s)",
             r.step,

@@ -31,7 +31,8 @@ use mcp_proto::msg::{ClaimKind, EvalClaim, EvalResult, PolicySnapshot};
 pub type Key = (Id, u64);
 
 /// The stable rank of `evaluator` for snapshot `key` (lower wins): 64-bit FNV-1a over the
-/// three identifiers, the same on every machine and Rust version.
+/// three identifiers, finished with the splitmix64 mixer (FNV alone keeps ids that differ
+/// in one letter correlated across steps), the same on every machine and Rust version.
 pub fn rank(evaluator: &Id, key: &Key) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     let mut eat = |bytes: &[u8]| {
@@ -45,7 +46,9 @@ pub fn rank(evaluator: &Id, key: &Key) -> u64 {
     eat(evaluator.as_str().as_bytes());
     eat(key.0.as_str().as_bytes());
     eat(&key.1.to_le_bytes());
-    h
+    h = (h ^ (h >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    h = (h ^ (h >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    h ^ (h >> 31)
 }
 
 #[derive(Debug, Default)]
@@ -372,8 +375,10 @@ mod tests {
     #[test]
     fn concurrent_work_spreads_over_evaluators() {
         let mut wins = [0usize; 2];
-        for step in 0..400u64 {
-            let mut c = Cluster::new(&["ev-a", "ev-b"]);
+        for i in 0..400u64 {
+            // Ids that differ in one letter, steps on a regular schedule: the worst case.
+            let step = 1500 * i;
+            let mut c = Cluster::new(&["eval-a", "eval-b"]);
             let key = (id("run"), step);
             c.snapshot(snap("run", step));
             let ca = c.nodes[0].propose(&key, 1);

@@ -19,11 +19,11 @@ use mcp_proto::keys::{self, Id, NodeRole};
 use mcp_proto::msg::{EvalClaim, EvalResult, Heartbeat, PolicySnapshot};
 use mcp_sim_bridge::{BridgeConfig, EnvPool};
 use zenoh::Wait;
-use zenoh::query::{ConsolidationMode, Query};
+use zenoh::query::Query;
 use zenoh::sample::SampleKind;
 
 use crate::ledger::{Key, Ledger, Settle};
-use crate::rollout::{EvalOutcome, evaluate_resilient};
+use crate::rollout::{EvalOutcome, EvalSpec, evaluate_resilient};
 use crate::{EvaluatorConfig, EvaluatorError, Result};
 
 /// What the control loop reacts to.
@@ -100,60 +100,43 @@ pub fn run(
     let alive_key = keys::all_alive(NodeRole::Evaluator);
 
     // Subscriptions first, so nothing published during the catch-up below is missed.
-    let mut subs = Vec::new();
-    {
-        let (tx, dropped) = (tx.clone(), dropped.clone());
-        subs.push(
-            session
-                .declare_subscriber(&snap_key)
-                .callback(move |s| {
-                    let key = s.key_expr().as_str();
-                    match mcp_bus::samples::snapshot(key, &s.payload().to_bytes()) {
-                        Ok(snap) => {
-                            let _ = tx.send(Event::Snapshot(Arc::new(snap)));
-                        }
-                        Err(e) => dropped.drop_msg(key, e),
+    let subs = vec![
+        {
+            let (tx, dropped) = (tx.clone(), dropped.clone());
+            mcp_bus::subscribe(&session, &snap_key, move |key, bytes| {
+                match mcp_bus::samples::snapshot(key, &bytes) {
+                    Ok(snap) => {
+                        let _ = tx.send(Event::Snapshot(Arc::new(snap)));
                     }
-                })
-                .wait()
-                .map_err(|e| op_err("subscribe", &snap_key, e))?,
-        );
-    }
-    {
-        let (tx, dropped) = (tx.clone(), dropped.clone());
-        subs.push(
-            session
-                .declare_subscriber(&claim_key)
-                .callback(
-                    move |s| match codec::decode::<EvalClaim>(&s.payload().to_bytes()) {
-                        Ok(c) => {
-                            let _ = tx.send(Event::Claim(c));
-                        }
-                        Err(e) => dropped.drop_msg(s.key_expr().as_str(), e),
-                    },
-                )
-                .wait()
-                .map_err(|e| op_err("subscribe", &claim_key, e))?,
-        );
-    }
-    {
-        let (tx, dropped) = (tx.clone(), dropped.clone());
-        subs.push(
-            session
-                .declare_subscriber(&result_key)
-                .callback(move |s| {
-                    let key = s.key_expr().as_str();
-                    match mcp_bus::samples::eval_result(key, &s.payload().to_bytes()) {
-                        Ok(r) => {
-                            let _ = tx.send(Event::Result(r));
-                        }
-                        Err(e) => dropped.drop_msg(key, e),
+                    Err(e) => dropped.drop_msg(key, e),
+                }
+            })?
+        },
+        {
+            let (tx, dropped) = (tx.clone(), dropped.clone());
+            mcp_bus::subscribe(
+                &session,
+                &claim_key,
+                move |key, bytes| match codec::decode::<EvalClaim>(&bytes) {
+                    Ok(c) => {
+                        let _ = tx.send(Event::Claim(c));
                     }
-                })
-                .wait()
-                .map_err(|e| op_err("subscribe", &result_key, e))?,
-        );
-    }
+                    Err(e) => dropped.drop_msg(key, e),
+                },
+            )?
+        },
+        {
+            let (tx, dropped) = (tx.clone(), dropped.clone());
+            mcp_bus::subscribe(&session, &result_key, move |key, bytes| {
+                match mcp_bus::samples::eval_result(key, &bytes) {
+                    Ok(r) => {
+                        let _ = tx.send(Event::Result(r));
+                    }
+                    Err(e) => dropped.drop_msg(key, e),
+                }
+            })?
+        },
+    ];
     let _alive_sub = {
         let tx = tx.clone();
         session
@@ -200,7 +183,7 @@ pub fn run(
     // Catch up: what others already claimed and evaluated, then the snapshots in the stores.
     let mut ledger = Ledger::new(me.clone());
     let wait = Duration::from_millis(cfg.catch_up_timeout_ms);
-    for (key, bytes) in query_remote(&session, &result_key, wait)? {
+    for (key, bytes) in mcp_bus::query_others(&session, &result_key, wait)? {
         match mcp_bus::samples::eval_result(&key, &bytes) {
             Ok(r) => {
                 ledger.on_result(r);
@@ -208,7 +191,7 @@ pub fn run(
             Err(e) => dropped.drop_msg(&key, e),
         }
     }
-    for (key, bytes) in query_remote(&session, &claim_key, wait)? {
+    for (key, bytes) in mcp_bus::query_others(&session, &claim_key, wait)? {
         match codec::decode::<EvalClaim>(&bytes) {
             Ok(c) => ledger.on_claim(&c),
             Err(e) => dropped.drop_msg(&key, e),
@@ -256,31 +239,6 @@ pub fn run(
     drop(subs);
     session.close().wait().map_err(|e| op_err("close", "", e))?;
     outcome.map(|()| summary)
-}
-
-/// A query answered by everybody but this session (its own queryables are not serving yet).
-fn query_remote(
-    session: &zenoh::Session,
-    key: &str,
-    timeout: Duration,
-) -> Result<Vec<(String, Vec<u8>)>> {
-    let replies = session
-        .get(key)
-        .allowed_destination(zenoh::sample::Locality::Remote)
-        .consolidation(ConsolidationMode::None)
-        .timeout(timeout)
-        .wait()
-        .map_err(|e| op_err("get", key, e))?;
-    let mut out = Vec::new();
-    while let Ok(reply) = replies.recv() {
-        if let Ok(s) = reply.result() {
-            out.push((
-                s.key_expr().to_string(),
-                s.payload().to_bytes().into_owned(),
-            ));
-        }
-    }
-    Ok(out)
 }
 
 struct Control<'a> {
@@ -551,17 +509,14 @@ fn evaluation_thread(
             let Some((_, p)) = pool.as_mut() else {
                 return Err("no env pool".into());
             };
-            evaluate_resilient(
-                p,
-                &actor,
-                cfg.protocol,
-                cfg.episodes(),
-                cfg.seed,
-                snap.step,
-                cfg.max_worker_restarts,
-                abort,
-            )
-            .map_err(|e| e.to_string())
+            let spec = EvalSpec {
+                protocol: cfg.protocol,
+                episodes: cfg.episodes(),
+                seed: cfg.seed,
+                step: snap.step,
+            };
+            evaluate_resilient(p, &actor, spec, cfg.max_worker_restarts, abort)
+                .map_err(|e| e.to_string())
         })();
         if abort.load(Ordering::SeqCst) {
             break;

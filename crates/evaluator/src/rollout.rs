@@ -30,18 +30,31 @@ pub struct EvalOutcome {
     pub worker_restarts: u32,
 }
 
-/// Runs `episodes` episodes of `actor` on the pool under `protocol`. Episode `i` resets with
-/// seed `seed·1_000_003 + i`, so which episodes are played does not depend on the pool's
-/// shape; the action noise comes from one ChaCha stream seeded by `(seed, step)`.
+/// What to evaluate: the protocol, how many episodes, the reset seed, and the snapshot's step
+/// (which also seeds the action noise).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EvalSpec {
+    pub protocol: EvalProtocol,
+    pub episodes: u32,
+    pub seed: u64,
+    pub step: u64,
+}
+
+/// Runs `spec.episodes` episodes of `actor` on the pool under `spec.protocol`. Episode `i`
+/// resets with seed `seed·1_000_003 + i`, so which episodes are played does not depend on the
+/// pool's shape; the action noise comes from one ChaCha stream seeded by `(seed, step)`.
 pub fn evaluate(
     pool: &mut EnvPool,
     actor: &Actor,
-    protocol: EvalProtocol,
-    episodes: u32,
-    seed: u64,
-    step: u64,
+    spec: EvalSpec,
     abort: &AtomicBool,
 ) -> Result<EvalOutcome> {
+    let EvalSpec {
+        protocol,
+        episodes,
+        seed,
+        step,
+    } = spec;
     let t0 = Instant::now();
     let info = pool.info().clone();
     if info.obs_dim != actor.obs_dim() || info.act_dim != actor.act_dim() {
@@ -134,20 +147,16 @@ pub fn evaluate(
 /// [`evaluate`], restarting crashed or hung Python workers and re-running the evaluation
 /// (all its episodes, so the result is the one an undisturbed run gives) up to
 /// `max_restarts` times.
-#[allow(clippy::too_many_arguments)]
 pub fn evaluate_resilient(
     pool: &mut EnvPool,
     actor: &Actor,
-    protocol: EvalProtocol,
-    episodes: u32,
-    seed: u64,
-    step: u64,
+    spec: EvalSpec,
     max_restarts: u32,
     abort: &AtomicBool,
 ) -> Result<EvalOutcome> {
     let mut restarts = 0;
     loop {
-        match evaluate(pool, actor, protocol, episodes, seed, step, abort) {
+        match evaluate(pool, actor, spec, abort) {
             Ok(mut out) => {
                 out.worker_restarts = restarts;
                 return Ok(out);
@@ -155,7 +164,7 @@ pub fn evaluate_resilient(
             Err(EvaluatorError::Bridge(e)) if e.needs_restart() && restarts < max_restarts => {
                 restarts += 1;
                 tracing::warn!(
-                    step,
+                    step = spec.step,
                     restarts,
                     "sim worker failed ({e}); restarting it and re-running the evaluation"
                 );

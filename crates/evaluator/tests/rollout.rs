@@ -5,7 +5,7 @@
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use mcp_evaluator::rollout::{EvalOutcome, evaluate, evaluate_resilient};
+use mcp_evaluator::rollout::{EvalOutcome, EvalSpec, evaluate, evaluate_resilient};
 use mcp_learner::device::inference_device;
 use mcp_learner::nets::{Activation, Policy};
 use mcp_learner::snapshot::{Actor, make_snapshot};
@@ -44,6 +44,15 @@ fn actor() -> Actor {
     Actor::from_snapshot(&snap, &device).unwrap()
 }
 
+fn spec(protocol: EvalProtocol, episodes: u32, seed: u64, step: u64) -> EvalSpec {
+    EvalSpec {
+        protocol,
+        episodes,
+        seed,
+        step,
+    }
+}
+
 fn same_episodes(a: &EvalOutcome, b: &EvalOutcome) {
     assert_eq!(a.episode_lengths, b.episode_lengths);
     assert_eq!(a.episode_success, b.episode_success);
@@ -57,16 +66,36 @@ fn lire_protocol_is_deterministic_and_runs_full_episodes() {
     let actor = actor();
     let never = AtomicBool::new(false);
     let mut pool = EnvPool::spawn(&cfg, "drawer-open", 1, 3).unwrap();
-    let a = evaluate(&mut pool, &actor, EvalProtocol::Lire, 4, 11, 0, &never).unwrap();
+    let a = evaluate(
+        &mut pool,
+        &actor,
+        spec(EvalProtocol::Lire, 4, 11, 0),
+        &never,
+    )
+    .unwrap();
     // LiRE: deterministic actions, every episode runs to the 500-step horizon.
     assert_eq!(a.episode_lengths, vec![500; 4]);
     // The same episodes on a differently shaped pool (deterministic actions: same result).
     let mut other = EnvPool::spawn(&cfg, "drawer-open", 2, 1).unwrap();
-    let b = evaluate(&mut other, &actor, EvalProtocol::Lire, 4, 11, 0, &never).unwrap();
+    let b = evaluate(
+        &mut other,
+        &actor,
+        spec(EvalProtocol::Lire, 4, 11, 0),
+        &never,
+    )
+    .unwrap();
     same_episodes(&a, &b);
     // Aborting stops an evaluation with an error rather than a partial result.
     let abort = AtomicBool::new(true);
-    assert!(evaluate(&mut pool, &actor, EvalProtocol::Lire, 4, 11, 0, &abort).is_err());
+    assert!(
+        evaluate(
+            &mut pool,
+            &actor,
+            spec(EvalProtocol::Lire, 4, 11, 0),
+            &abort
+        )
+        .is_err()
+    );
 }
 
 #[test]
@@ -75,8 +104,13 @@ fn crashed_worker_is_restarted_and_its_episodes_rerun() {
     let actor = actor();
     let never = AtomicBool::new(false);
     let mut pool = EnvPool::spawn(&cfg, "drawer-open", 1, 2).unwrap();
-    let undisturbed =
-        evaluate(&mut pool, &actor, EvalProtocol::Authors, 8, 3, 100, &never).unwrap();
+    let undisturbed = evaluate(
+        &mut pool,
+        &actor,
+        spec(EvalProtocol::Authors, 8, 3, 100),
+        &never,
+    )
+    .unwrap();
     assert_eq!(undisturbed.worker_restarts, 0);
 
     let pid = pool.worker_mut(0).pid().unwrap();
@@ -92,10 +126,7 @@ fn crashed_worker_is_restarted_and_its_episodes_rerun() {
     let out = evaluate_resilient(
         &mut pool,
         &actor,
-        EvalProtocol::Authors,
-        8,
-        3,
-        100,
+        spec(EvalProtocol::Authors, 8, 3, 100),
         3,
         &never,
     )

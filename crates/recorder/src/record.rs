@@ -66,6 +66,14 @@ enum Event {
     Query(Query),
 }
 
+fn metrics_event(key: &str, bytes: Vec<u8>) -> std::result::Result<Event, String> {
+    decode_metrics(key, &bytes).map(|m| Event::Metrics(m, bytes))
+}
+
+fn eval_event(key: &str, bytes: Vec<u8>) -> std::result::Result<Event, String> {
+    decode_eval(key, &bytes).map(|r| Event::Eval(r, bytes))
+}
+
 struct RunFiles {
     dir: PathBuf,
     metrics: File,
@@ -207,44 +215,23 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
             problem: e.to_string(),
         })
     };
-    let _metrics_sub = {
+    // Decoded samples go to the loop; anything else is counted and logged.
+    let forward = |decode: fn(&str, Vec<u8>) -> std::result::Result<Event, String>| {
         let (tx, dropped) = (tx.clone(), dropped.clone());
-        session
-            .declare_subscriber(&metrics_key)
-            .callback(move |s| {
-                let bytes = s.payload().to_bytes().into_owned();
-                match decode_metrics(s.key_expr().as_str(), &bytes) {
-                    Ok(m) => {
-                        let _ = tx.send(Event::Metrics(m, bytes));
-                    }
-                    Err(e) => {
-                        dropped.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!(key = %s.key_expr(), "dropping metrics message: {e}");
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| op("subscribe", &metrics_key, e))?
+        move |key: &str, bytes: Vec<u8>| match decode(key, bytes) {
+            Ok(ev) => {
+                let _ = tx.send(ev);
+            }
+            Err(e) => {
+                dropped.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(%key, "dropping message: {e}");
+            }
+        }
     };
-    let _eval_sub = {
-        let (tx, dropped) = (tx.clone(), dropped.clone());
-        session
-            .declare_subscriber(&eval_key)
-            .callback(move |s| {
-                let bytes = s.payload().to_bytes().into_owned();
-                match decode_eval(s.key_expr().as_str(), &bytes) {
-                    Ok(r) => {
-                        let _ = tx.send(Event::Eval(r, bytes));
-                    }
-                    Err(e) => {
-                        dropped.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!(key = %s.key_expr(), "dropping evaluation result: {e}");
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| op("subscribe", &eval_key, e))?
-    };
+    let _subs = [
+        mcp_bus::subscribe(&session, &metrics_key, forward(metrics_event))?,
+        mcp_bus::subscribe(&session, &eval_key, forward(eval_event))?,
+    ];
     let _queryable = {
         let tx = tx.clone();
         session
@@ -257,19 +244,9 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
     };
     let _token = mcp_bus::declare_alive(&session, NodeRole::Recorder, &me)?;
     // Results published while the recorder was down, still held by the evaluators.
-    let catch_up = session
-        .get(&eval_key)
-        .allowed_destination(zenoh::sample::Locality::Remote)
-        .consolidation(zenoh::query::ConsolidationMode::None)
-        .timeout(Duration::from_secs(2))
-        .wait()
-        .map_err(|e| op("get", &eval_key, e))?;
-    while let Ok(reply) = catch_up.recv() {
-        if let Ok(s) = reply.result() {
-            let bytes = s.payload().to_bytes().into_owned();
-            if let Ok(r) = decode_eval(s.key_expr().as_str(), &bytes) {
-                let _ = tx.send(Event::Eval(r, bytes));
-            }
+    for (key, bytes) in mcp_bus::query_others(&session, &eval_key, Duration::from_secs(2))? {
+        if let Ok(ev) = eval_event(&key, bytes) {
+            let _ = tx.send(ev);
         }
     }
     drop(tx);

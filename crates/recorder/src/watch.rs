@@ -135,6 +135,23 @@ fn one_line(ev: &Event) -> Option<String> {
     }
 }
 
+fn stdout_err(e: std::io::Error) -> RecorderError {
+    RecorderError::Io {
+        path: "<stdout>".into(),
+        source: e,
+    }
+}
+
+/// Replaces the `drawn` lines printed last with `lines`; returns how many are on screen now.
+fn redraw(out: &mut dyn Write, drawn: usize, lines: &[String]) -> Result<usize> {
+    if drawn > 0 {
+        write!(out, "\x1b[{drawn}A\x1b[J").map_err(stdout_err)?;
+    }
+    writeln!(out, "{}", lines.join("\n")).map_err(stdout_err)?;
+    out.flush().map_err(stdout_err)?;
+    Ok(lines.len())
+}
+
 /// Watches until `stop`, the timeout, or (with `until_complete`) completion.
 pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> Result<WatchEnd> {
     let session = mcp_bus::open_client(&cfg.router)?;
@@ -144,39 +161,24 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
     let eval_key = format!("{root}/run/{part}/eval/*");
     let beat_key = format!("{root}/node/*/heartbeat");
     let (tx, rx) = mpsc::channel::<Event>();
-    let op = |op: &'static str, key: &str, e: zenoh::Error| {
-        RecorderError::Bus(mcp_bus::BusError::Op {
-            op,
-            key: key.to_owned(),
-            problem: e.to_string(),
-        })
-    };
     let mut subs = Vec::new();
     for (key, kind) in [(&metrics_key, 0u8), (&eval_key, 1), (&beat_key, 2)] {
         let tx = tx.clone();
-        subs.push(
-            session
-                .declare_subscriber(key)
-                .callback(move |s| {
-                    let k = s.key_expr().as_str();
-                    let bytes = s.payload().to_bytes().into_owned();
-                    let ev = match kind {
-                        0 => decode_metrics(k, &bytes).map(|m| Event::Metrics(m, bytes)),
-                        1 => decode_eval(k, &bytes).map(|r| Event::Eval(r, bytes)),
-                        _ => codec::decode_json::<Heartbeat>(&bytes)
-                            .map(Event::Beat)
-                            .map_err(|e| e.to_string()),
-                    };
-                    match ev {
-                        Ok(ev) => {
-                            let _ = tx.send(ev);
-                        }
-                        Err(e) => tracing::debug!(key = %k, "ignoring message: {e}"),
-                    }
-                })
-                .wait()
-                .map_err(|e| op("subscribe", key, e))?,
-        );
+        subs.push(mcp_bus::subscribe(&session, key, move |k, bytes| {
+            let ev = match kind {
+                0 => decode_metrics(k, &bytes).map(|m| Event::Metrics(m, bytes)),
+                1 => decode_eval(k, &bytes).map(|r| Event::Eval(r, bytes)),
+                _ => codec::decode_json::<Heartbeat>(&bytes)
+                    .map(Event::Beat)
+                    .map_err(|e| e.to_string()),
+            };
+            match ev {
+                Ok(ev) => {
+                    let _ = tx.send(ev);
+                }
+                Err(e) => tracing::debug!(key = %k, "ignoring message: {e}"),
+            }
+        })?);
     }
     let _token = mcp_bus::declare_alive(
         &session,
@@ -184,19 +186,9 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
         &mcp_bus::default_node_id("watch"),
     )?;
     // History: results already published (answered by the recorder and the evaluators).
-    if let Ok(replies) = session
-        .get(&eval_key)
-        .consolidation(zenoh::query::ConsolidationMode::None)
-        .timeout(Duration::from_secs(2))
-        .wait()
-    {
-        while let Ok(reply) = replies.recv() {
-            if let Ok(s) = reply.result() {
-                let bytes = s.payload().to_bytes().into_owned();
-                if let Ok(r) = decode_eval(s.key_expr().as_str(), &bytes) {
-                    let _ = tx.send(Event::Eval(r, bytes));
-                }
-            }
+    for (key, bytes) in mcp_bus::query_others(&session, &eval_key, Duration::from_secs(2))? {
+        if let Ok(r) = decode_eval(&key, &bytes) {
+            let _ = tx.send(Event::Eval(r, bytes));
         }
     }
     drop(tx);
@@ -208,12 +200,8 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
     let mut drawn = 0usize;
     let mut last_draw = Instant::now() - Duration::from_secs(60);
     let mut last_progress = Instant::now();
-    let w = |out: &mut dyn Write, s: &str| -> Result<()> {
-        writeln!(out, "{s}").map_err(|e| RecorderError::Io {
-            path: "<stdout>".into(),
-            source: e,
-        })
-    };
+    let w =
+        |out: &mut dyn Write, s: &str| -> Result<()> { writeln!(out, "{s}").map_err(stdout_err) };
     let complete = loop {
         let done = !views.runs.is_empty()
             && views.runs.values().all(RunView::is_complete)
@@ -253,14 +241,7 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
         }
         if tty && last_draw.elapsed() >= Duration::from_millis(500) {
             last_draw = Instant::now();
-            let lines = table(&views, &beats);
-            let mut s = String::new();
-            if drawn > 0 {
-                s.push_str(&format!("\x1b[{drawn}A\x1b[J"));
-            }
-            s.push_str(&lines.join("\n"));
-            w(out, &s)?;
-            drawn = lines.len();
+            drawn = redraw(out, drawn, &table(&views, &beats))?;
         } else if !tty && !cfg.json && last_progress.elapsed() >= Duration::from_secs(30) {
             last_progress = Instant::now();
             for v in views.runs.values() {
@@ -277,13 +258,7 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
         }
     };
     if tty {
-        let lines = table(&views, &beats);
-        let mut s = String::new();
-        if drawn > 0 {
-            s.push_str(&format!("\x1b[{drawn}A\x1b[J"));
-        }
-        s.push_str(&lines.join("\n"));
-        w(out, &s)?;
+        redraw(out, drawn, &table(&views, &beats))?;
     }
     drop(subs);
     let _ = session.close().wait();
