@@ -9,6 +9,7 @@ mod nodes;
 mod pyrun;
 mod results;
 mod summarize;
+mod sweep;
 mod train;
 
 use anyhow::Result;
@@ -63,6 +64,8 @@ enum Command {
     Plot(nodes::PlotArgs),
     /// Benchmark evaluation episodes/s with 1 vs 2 evaluator nodes and snapshot→evaluation latency.
     BenchEval(eval_bench::BenchEvalArgs),
+    /// Sweeps: `plan` validates a sweep file and lists its trials.
+    Sweep(sweep::SweepArgs),
     /// Score runs from their evaluations (mean of the last 5) and write the result file.
     Summarize(summarize::SummarizeArgs),
 }
@@ -115,6 +118,7 @@ fn main() -> Result<()> {
         Command::Watch(a) => nodes::watch(a),
         Command::Plot(a) => nodes::plot(a),
         Command::BenchEval(a) => eval_bench::bench_eval(a),
+        Command::Sweep(a) => sweep::sweep(a),
         Command::Bc(a) => train::bc(a),
         Command::Router(a) => router(a),
         Command::BenchLearner(a) => learner_bench::bench_learner(a),

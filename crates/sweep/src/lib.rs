@@ -1,0 +1,24 @@
+//! **mcp-sweep** — hyper-parameter sweeps (SPEC §6):
+//! - [`spec`]: the sweep file (TOML): fixed fields, a Cartesian grid, coupled groups and
+//!   seeds, validated against the trial fields and the learner's config, expanded into
+//!   trials;
+//! - [`state`]: every trial's state (pending / leased / done / failed after n attempts) and
+//!   the leasing rules, replayed from and written to an append-only journal.
+
+pub mod spec;
+pub mod state;
+
+#[derive(Debug, thiserror::Error)]
+pub enum SweepError {
+    #[error("sweep spec {file}: {problem}")]
+    Spec { file: String, problem: String },
+    #[error("journal {file}: {problem}")]
+    Journal { file: String, problem: String },
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+}
+
+pub type Result<T, E = SweepError> = std::result::Result<T, E>;

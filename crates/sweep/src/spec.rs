@@ -1,0 +1,553 @@
+//! The sweep file.
+//!
+//! ```toml
+//! id = "table3-lambda1"            # the sweep's id (letters, digits, `_ . -`)
+//! seeds = [0, 1, 2]
+//!
+//! [fixed]                          # set in every trial
+//! task = "drawer-open"
+//! data = "data/drawer-open/dataset.npz"
+//! preferences = 1000
+//! "mcp.steps" = 5000
+//!
+//! [grid]                           # the Cartesian product of these axes
+//! "mcp.lambda1" = [0.3, 1.0, 3.0]
+//!
+//! [[coupled.task]]                 # one axis whose points set several fields together
+//! task = "drawer-open"
+//! data = "data/drawer-open/dataset.npz"
+//! [[coupled.task]]
+//! task = "lever-pull"
+//! data = "data/lever-pull/dataset.npz"
+//! ```
+//!
+//! A field is either a trial field ([`TRIAL_FIELDS`]) or a dotted path into the learner's
+//! config (`mcp.lambda1`, `reward.epochs`, …). Every expanded trial's learner config is
+//! built and validated, so an unknown field or an invalid value is an error before anything
+//! runs. A field may be set in one place only (fixed, grid or one coupled group).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use mcp_learner::LearnerConfig;
+use mcp_proto::keys::Id;
+use mcp_proto::msg::{ParamValue, TrialSpec};
+
+use crate::{Result, SweepError};
+
+/// Fields of a trial that are not learner-config paths.
+pub const TRIAL_FIELDS: &[(&str, &str)] = &[
+    ("task", "Meta-World task of the run (required)"),
+    ("data", "dataset .npz the run trains on (required)"),
+    ("algorithm", "learner algorithm (default `mcp`)"),
+    (
+        "preferences",
+        "number of preference pairs sampled by the scripted teacher (default 1000)",
+    ),
+    (
+        "flip",
+        "label-flip probability of the teacher, in [0, 0.5] (default 0)",
+    ),
+    (
+        "snapshot_every",
+        "snapshot / evaluation period in steps (default 5000)",
+    ),
+];
+
+/// Algorithms a trial can run (issue 6 adds the baselines).
+pub const ALGORITHMS: &[&str] = &["mcp"];
+
+/// One expanded trial.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trial {
+    pub id: Id,
+    /// Index of its configuration: the trials of one configuration differ only in the seed.
+    pub config_index: usize,
+    pub seed: u64,
+    pub params: BTreeMap<String, ParamValue>,
+}
+
+impl Trial {
+    pub fn to_spec(&self, sweep: &Id) -> TrialSpec {
+        TrialSpec {
+            sweep_id: sweep.clone(),
+            trial_id: self.id.clone(),
+            seed: self.seed,
+            params: self.params.clone(),
+        }
+    }
+}
+
+/// A parsed and validated sweep.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepSpec {
+    pub id: Id,
+    pub seeds: Vec<u64>,
+    pub trials: Vec<Trial>,
+    /// The fields that vary across configurations (grid axes and coupled fields), in order.
+    pub varying: Vec<String>,
+}
+
+fn spec_err(file: &str, problem: impl Into<String>) -> SweepError {
+    SweepError::Spec {
+        file: file.to_owned(),
+        problem: problem.into(),
+    }
+}
+
+fn param(file: &str, field: &str, v: &toml::Value) -> Result<ParamValue> {
+    Ok(match v {
+        toml::Value::Boolean(b) => ParamValue::Bool(*b),
+        toml::Value::Integer(i) => ParamValue::Int(*i),
+        toml::Value::Float(f) if f.is_finite() => ParamValue::Float(*f),
+        toml::Value::String(s) => ParamValue::Str(s.clone()),
+        other => {
+            return Err(spec_err(
+                file,
+                format!("`{field}` = {other}: a value must be a boolean, number or string"),
+            ));
+        }
+    })
+}
+
+/// A parameter value as it appears on a `--set key=value` line.
+pub fn value_text(v: &ParamValue) -> String {
+    match v {
+        ParamValue::Bool(b) => b.to_string(),
+        ParamValue::Int(i) => i.to_string(),
+        ParamValue::Float(f) => {
+            let s = f.to_string();
+            if s.contains(['.', 'e', 'E']) {
+                s
+            } else {
+                format!("{s}.0")
+            }
+        }
+        ParamValue::Str(s) => s.clone(),
+    }
+}
+
+fn is_trial_field(k: &str) -> bool {
+    TRIAL_FIELDS.iter().any(|(f, _)| *f == k)
+}
+
+/// The learner config of a trial's parameters (task defaults, then every dotted field).
+pub fn learner_config(params: &BTreeMap<String, ParamValue>) -> Result<LearnerConfig, String> {
+    let task = match params.get("task") {
+        Some(ParamValue::Str(t)) => t.clone(),
+        _ => return Err("no `task`".into()),
+    };
+    let overrides: Vec<String> = params
+        .iter()
+        .filter(|(k, _)| !is_trial_field(k))
+        .map(|(k, v)| format!("{k}={}", value_text(v)))
+        .collect();
+    LearnerConfig::for_task(&task)
+        .0
+        .apply(None, &overrides)
+        .map_err(|e| e.to_string())
+}
+
+impl SweepSpec {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|source| SweepError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    pub fn parse(text: &str, file: &str) -> Result<Self> {
+        let doc: toml::Table = toml::from_str(text).map_err(|e| spec_err(file, e.to_string()))?;
+        for k in doc.keys() {
+            if !["id", "seeds", "fixed", "grid", "coupled"].contains(&k.as_str()) {
+                return Err(spec_err(
+                    file,
+                    format!(
+                        "unknown top-level key `{k}` (expected id, seeds, fixed, grid, coupled)"
+                    ),
+                ));
+            }
+        }
+        let id = match doc.get("id") {
+            Some(toml::Value::String(s)) => {
+                Id::new(s.clone()).map_err(|e| spec_err(file, format!("`id`: {e}")))?
+            }
+            _ => return Err(spec_err(file, "`id` (a string) is required")),
+        };
+        let seeds: Vec<u64> = match doc.get("seeds") {
+            Some(toml::Value::Array(a)) => a
+                .iter()
+                .map(|v| match v {
+                    toml::Value::Integer(i) if *i >= 0 => Ok(*i as u64),
+                    other => Err(spec_err(
+                        file,
+                        format!("seed {other} is not a non-negative integer"),
+                    )),
+                })
+                .collect::<Result<_>>()?,
+            _ => return Err(spec_err(file, "`seeds` (a list of integers) is required")),
+        };
+        if seeds.is_empty() {
+            return Err(spec_err(file, "`seeds` is empty"));
+        }
+        if seeds.iter().collect::<BTreeSet<_>>().len() != seeds.len() {
+            return Err(spec_err(file, "`seeds` lists a seed twice"));
+        }
+        let table = |key: &str| -> Result<toml::Table> {
+            match doc.get(key) {
+                None => Ok(toml::Table::new()),
+                Some(toml::Value::Table(t)) => Ok(t.clone()),
+                Some(_) => Err(spec_err(file, format!("`{key}` must be a table"))),
+            }
+        };
+        let mut owner: BTreeMap<String, String> = BTreeMap::new();
+        let mut claim = |field: &str, place: String| -> Result<()> {
+            if let Some(prev) = owner.insert(field.to_owned(), place.clone()) {
+                return Err(spec_err(
+                    file,
+                    format!("`{field}` is set in {prev} and again in {place}"),
+                ));
+            }
+            Ok(())
+        };
+        let mut fixed = BTreeMap::new();
+        for (k, v) in table("fixed")? {
+            claim(&k, "[fixed]".into())?;
+            fixed.insert(k.clone(), param(file, &k, &v)?);
+        }
+        // Axes: each is a list of points; a point sets one or more fields.
+        let mut axes: Vec<(String, Vec<BTreeMap<String, ParamValue>>)> = Vec::new();
+        let mut varying = Vec::new();
+        for (k, v) in table("grid")? {
+            claim(&k, "[grid]".into())?;
+            let toml::Value::Array(values) = v else {
+                return Err(spec_err(
+                    file,
+                    format!("grid axis `{k}` must be a list of values"),
+                ));
+            };
+            if values.is_empty() {
+                return Err(spec_err(file, format!("grid axis `{k}` is empty")));
+            }
+            let points = values
+                .iter()
+                .map(|x| Ok(BTreeMap::from([(k.clone(), param(file, &k, x)?)])))
+                .collect::<Result<Vec<_>>>()?;
+            varying.push(k.clone());
+            axes.push((k, points));
+        }
+        for (group, v) in table("coupled")? {
+            let toml::Value::Array(points) = v else {
+                return Err(spec_err(
+                    file,
+                    format!(
+                        "coupled group `{group}` must be a list of tables ([[coupled.{group}]])"
+                    ),
+                ));
+            };
+            if points.is_empty() {
+                return Err(spec_err(file, format!("coupled group `{group}` is empty")));
+            }
+            let mut fields: Option<BTreeSet<String>> = None;
+            let mut parsed = Vec::new();
+            for p in &points {
+                let toml::Value::Table(t) = p else {
+                    return Err(spec_err(
+                        file,
+                        format!("coupled group `{group}` must hold tables"),
+                    ));
+                };
+                let keys: BTreeSet<String> = t.keys().cloned().collect();
+                if fields.as_ref().is_some_and(|f| *f != keys) {
+                    return Err(spec_err(
+                        file,
+                        format!("the points of coupled group `{group}` set different fields"),
+                    ));
+                }
+                fields.get_or_insert(keys);
+                parsed.push(
+                    t.iter()
+                        .map(|(k, x)| Ok((k.clone(), param(file, k, x)?)))
+                        .collect::<Result<BTreeMap<_, _>>>()?,
+                );
+            }
+            for f in fields.unwrap_or_default() {
+                claim(&f, format!("[[coupled.{group}]]"))?;
+                varying.push(f);
+            }
+            axes.push((format!("coupled.{group}"), parsed));
+        }
+        // Every field must be a trial field or a learner path; check on a sample first so
+        // the error names the field rather than a trial.
+        for k in owner.keys() {
+            if !is_trial_field(k) && !k.contains('.') {
+                let known: Vec<&str> = TRIAL_FIELDS.iter().map(|(f, _)| *f).collect();
+                return Err(spec_err(
+                    file,
+                    format!(
+                        "unknown field `{k}` (trial fields: {}; learner fields are dotted paths such as mcp.lambda1)",
+                        known.join(", ")
+                    ),
+                ));
+            }
+        }
+        // The product, in a fixed order: the first axis varies slowest.
+        let mut configs: Vec<BTreeMap<String, ParamValue>> = vec![fixed];
+        for (_, points) in &axes {
+            configs = configs
+                .into_iter()
+                .flat_map(|c| {
+                    points.iter().map(move |p| {
+                        let mut c = c.clone();
+                        c.extend(p.clone());
+                        c
+                    })
+                })
+                .collect();
+        }
+        let mut trials = Vec::new();
+        for (ci, mut params) in configs.into_iter().enumerate() {
+            params
+                .entry("algorithm".into())
+                .or_insert_with(|| ParamValue::Str("mcp".into()));
+            params
+                .entry("preferences".into())
+                .or_insert(ParamValue::Int(1000));
+            params
+                .entry("flip".into())
+                .or_insert(ParamValue::Float(0.0));
+            params
+                .entry("snapshot_every".into())
+                .or_insert(ParamValue::Int(5000));
+            check_trial_fields(&params).map_err(|p| {
+                spec_err(
+                    file,
+                    format!("configuration {ci} ({}): {p}", describe(&params, &varying)),
+                )
+            })?;
+            learner_config(&params).map_err(|p| {
+                spec_err(
+                    file,
+                    format!("configuration {ci} ({}): {p}", describe(&params, &varying)),
+                )
+            })?;
+            for &seed in &seeds {
+                let tid = Id::new(format!("c{ci:03}-s{seed}"))
+                    .map_err(|e| spec_err(file, e.to_string()))?;
+                trials.push(Trial {
+                    id: tid,
+                    config_index: ci,
+                    seed,
+                    params: params.clone(),
+                });
+            }
+        }
+        Ok(Self {
+            id,
+            seeds,
+            trials,
+            varying,
+        })
+    }
+
+    /// One line per trial: id, seed and the varying fields.
+    pub fn describe_trials(&self) -> Vec<String> {
+        self.trials
+            .iter()
+            .map(|t| {
+                format!(
+                    "{:<12} seed {:<4} {}",
+                    t.id.as_str(),
+                    t.seed,
+                    describe(&t.params, &self.varying)
+                )
+            })
+            .collect()
+    }
+}
+
+/// `field=value` for the varying fields of a trial.
+pub fn describe(params: &BTreeMap<String, ParamValue>, varying: &[String]) -> String {
+    varying
+        .iter()
+        .filter_map(|k| params.get(k).map(|v| format!("{k}={}", value_text(v))))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+fn check_trial_fields(p: &BTreeMap<String, ParamValue>) -> Result<(), String> {
+    match p.get("task") {
+        Some(ParamValue::Str(s)) if !s.is_empty() => {}
+        Some(_) => return Err("`task` must be a task name".into()),
+        None => return Err("`task` is not set".into()),
+    }
+    match p.get("data") {
+        Some(ParamValue::Str(s)) if !s.is_empty() => {}
+        Some(_) => return Err("`data` must be a path".into()),
+        None => return Err("`data` is not set".into()),
+    }
+    match p.get("algorithm") {
+        Some(ParamValue::Str(a)) if ALGORITHMS.contains(&a.as_str()) => {}
+        other => {
+            return Err(format!(
+                "`algorithm` = {other:?}: known algorithms are {}",
+                ALGORITHMS.join(", ")
+            ));
+        }
+    }
+    match p.get("preferences") {
+        Some(ParamValue::Int(n)) if *n > 0 => {}
+        other => {
+            return Err(format!(
+                "`preferences` = {other:?}: must be a positive integer"
+            ));
+        }
+    }
+    let flip = match p.get("flip") {
+        Some(ParamValue::Float(f)) => *f,
+        Some(ParamValue::Int(i)) => *i as f64,
+        other => return Err(format!("`flip` = {other:?}: must be a number")),
+    };
+    if !(0.0..=0.5).contains(&flip) {
+        return Err(format!("`flip` = {flip}: must be in [0, 0.5]"));
+    }
+    match p.get("snapshot_every") {
+        Some(ParamValue::Int(n)) if *n > 0 => Ok(()),
+        other => Err(format!(
+            "`snapshot_every` = {other:?}: must be a positive integer"
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const OK: &str = r#"
+id = "t3"
+seeds = [0, 1, 2]
+[fixed]
+task = "drawer-open"
+data = "d.npz"
+"mcp.steps" = 100
+[grid]
+"mcp.lambda1" = [0.3, 1.0]
+"mcp.lambda2" = [0.1, 1.0, 10.0]
+[[coupled.prefs]]
+preferences = 500
+flip = 0.0
+[[coupled.prefs]]
+preferences = 1000
+flip = 0.1
+"#;
+
+    #[test]
+    fn expands_grid_coupled_and_seeds() {
+        let s = SweepSpec::parse(OK, "ok.toml").unwrap();
+        assert_eq!(s.trials.len(), 2 * 3 * 2 * 3);
+        let ids: BTreeSet<&str> = s.trials.iter().map(|t| t.id.as_str()).collect();
+        assert_eq!(ids.len(), s.trials.len(), "ids are unique");
+        assert_eq!(s.trials[0].id.as_str(), "c000-s0");
+        // Coupled fields move together.
+        for t in &s.trials {
+            let pair = (t.params["preferences"].clone(), t.params["flip"].clone());
+            assert!(
+                pair == (ParamValue::Int(500), ParamValue::Float(0.0))
+                    || pair == (ParamValue::Int(1000), ParamValue::Float(0.1)),
+                "{pair:?}"
+            );
+            let cfg = learner_config(&t.params).unwrap();
+            assert_eq!(cfg.mcp.steps, 100);
+        }
+        // Trials of one configuration differ only in their seed.
+        let c0: Vec<&Trial> = s.trials.iter().filter(|t| t.config_index == 0).collect();
+        assert_eq!(c0.len(), 3);
+        assert!(c0.iter().all(|t| t.params == c0[0].params));
+        assert_eq!(
+            s.varying,
+            vec!["mcp.lambda1", "mcp.lambda2", "flip", "preferences"]
+        );
+        // Parsing is deterministic.
+        assert_eq!(SweepSpec::parse(OK, "ok.toml").unwrap(), s);
+    }
+
+    fn err(text: &str) -> String {
+        SweepSpec::parse(text, "bad.toml").unwrap_err().to_string()
+    }
+
+    #[test]
+    fn invalid_specs_are_clear_errors() {
+        let base = "id = \"x\"\nseeds = [0]\n[fixed]\ntask = \"drawer-open\"\ndata = \"d.npz\"\n";
+        let cases = [
+            (
+                format!("{base}[grid]\n\"mcp.lambda1\" = []\n"),
+                "grid axis `mcp.lambda1` is empty",
+            ),
+            (
+                format!("{base}[grid]\nlambda = [1.0]\n"),
+                "unknown field `lambda`",
+            ),
+            (
+                format!("{base}[grid]\n\"mcp.lambda9\" = [1.0]\n"),
+                "lambda9",
+            ),
+            (
+                format!("{base}[grid]\n\"mcp.lambda1\" = [-1.0]\n"),
+                "configuration 0 (mcp.lambda1=-1.0)",
+            ),
+            (
+                format!("{base}[grid]\ntask = [\"lever-pull\"]\n"),
+                "`task` is set in [fixed] and again in [grid]",
+            ),
+            (
+                format!("{base}[grid]\nalgorithm = [\"ppo\"]\n"),
+                "known algorithms are mcp",
+            ),
+            (
+                format!("{base}[grid]\nflip = [0.7]\n"),
+                "must be in [0, 0.5]",
+            ),
+            ("id = \"x\"\nseeds = []\n".to_owned(), "`seeds` is empty"),
+            (
+                "id = \"x\"\nseeds = [1, 1]\n".to_owned(),
+                "lists a seed twice",
+            ),
+            ("id = \"a/b\"\nseeds = [1]\n".to_owned(), "`id`"),
+            ("seeds = [1]\n".to_owned(), "`id` (a string) is required"),
+            (format!("{base}grids = 1\n"), "unknown"),
+            (
+                "id = \"x\"\nseeds = [0]\n[fixed]\ntask = \"drawer-open\"\n".to_owned(),
+                "`data` is not set",
+            ),
+            (
+                format!("{base}[[coupled.g]]\npreferences = 5\n[[coupled.g]]\nflip = 0.1\n"),
+                "set different fields",
+            ),
+        ];
+        for (text, want) in cases {
+            let e = err(&text);
+            assert!(e.contains(want), "for\n{text}\nwanted `{want}` in: {e}");
+            assert!(e.contains("bad.toml"), "{e}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod shipped {
+    /// The sweep files shipped in `deploy/sweeps/` stay valid.
+    #[test]
+    fn deploy_sweeps_parse() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/sweeps");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                let s = super::SweepSpec::load(&p).unwrap();
+                assert_eq!(s.trials.len(), 15, "{}", p.display());
+                n += 1;
+            }
+        }
+        assert!(n >= 2);
+    }
+}

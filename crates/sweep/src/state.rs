@@ -1,0 +1,742 @@
+//! Every trial's state and the leasing rules, kept as an event log.
+//!
+//! Each change is an [`Event`]; [`SweepState::apply`] is the only code that changes state, so
+//! replaying the journal rebuilds exactly the state that was acknowledged. The coordinator
+//! asks the state what a request means (`lease`, `renew`, `report`, `worker_gone`,
+//! `expire` return events without applying them), appends the event to the [`Journal`]
+//! (written and synced to disk), applies it, and only then answers.
+//!
+//! A trial is `Pending`, `Leased` to one worker until an expiry (renewed while it runs),
+//! `Done` with its score and curve, or `Failed` after `max_attempts` attempts. A lease that
+//! expires, whose worker disappears, or whose worker reports a failure costs one attempt and
+//! returns the trial to `Pending` while attempts remain. A `Done` trial is never leased again.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+
+use mcp_proto::keys::Id;
+use mcp_proto::msg::{Lease, SweepProgress, TrialOutcome, TrialResult, TrialSpec};
+use serde::{Deserialize, Serialize};
+
+use crate::{Result, SweepError};
+
+/// One line of the journal.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum Event {
+    /// The first line: the sweep and its trials.
+    Created {
+        sweep: Id,
+        trials: Vec<TrialSpec>,
+        max_attempts: u32,
+        lease_ms: u64,
+    },
+    Leased {
+        trial: Id,
+        lease_id: Id,
+        worker: Id,
+        attempt: u32,
+        expires_unix_ms: u64,
+    },
+    Renewed {
+        trial: Id,
+        lease_id: Id,
+        expires_unix_ms: u64,
+    },
+    /// Back to pending (worker gone, lease expired, failure with attempts left).
+    Returned {
+        trial: Id,
+        lease_id: Id,
+        reason: String,
+    },
+    Done {
+        trial: Id,
+        lease_id: Id,
+        worker: Id,
+        score: f64,
+        curve: Vec<(u64, f64)>,
+    },
+    /// Out of attempts.
+    Failed {
+        trial: Id,
+        lease_id: Id,
+        reason: String,
+    },
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Status {
+    Pending,
+    Leased {
+        lease_id: Id,
+        worker: Id,
+        expires_unix_ms: u64,
+    },
+    Done {
+        worker: Id,
+        score: f64,
+        curve: Vec<(u64, f64)>,
+    },
+    Failed {
+        reason: String,
+    },
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrialState {
+    pub spec: TrialSpec,
+    pub status: Status,
+    /// Leases granted so far.
+    pub attempts: u32,
+    /// Why earlier attempts ended.
+    pub history: Vec<String>,
+}
+
+/// The whole sweep, as the journal says it is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepState {
+    pub sweep: Id,
+    pub max_attempts: u32,
+    pub lease_ms: u64,
+    /// In the spec's order.
+    pub order: Vec<Id>,
+    pub trials: BTreeMap<Id, TrialState>,
+}
+
+impl SweepState {
+    /// The state a `Created` event starts.
+    pub fn from_created(ev: &Event) -> Option<Self> {
+        let Event::Created {
+            sweep,
+            trials,
+            max_attempts,
+            lease_ms,
+        } = ev
+        else {
+            return None;
+        };
+        Some(Self {
+            sweep: sweep.clone(),
+            max_attempts: *max_attempts,
+            lease_ms: *lease_ms,
+            order: trials.iter().map(|t| t.trial_id.clone()).collect(),
+            trials: trials
+                .iter()
+                .map(|t| {
+                    (
+                        t.trial_id.clone(),
+                        TrialState {
+                            spec: t.clone(),
+                            status: Status::Pending,
+                            attempts: 0,
+                            history: Vec::new(),
+                        },
+                    )
+                })
+                .collect(),
+        })
+    }
+
+    fn leased_under(&self, trial: &Id, lease: &Id) -> bool {
+        matches!(self.trials.get(trial).map(|t| &t.status),
+            Some(Status::Leased { lease_id, .. }) if lease_id == lease)
+    }
+
+    /// Applies an event; an event that does not fit the state (a journal edited by hand, a
+    /// bug) is an error rather than a silent change.
+    pub fn apply(&mut self, ev: &Event) -> std::result::Result<(), String> {
+        match ev {
+            Event::Created { .. } => Err("a second `created` event".into()),
+            Event::Leased {
+                trial,
+                lease_id,
+                worker,
+                attempt,
+                expires_unix_ms,
+            } => {
+                let t = self
+                    .trials
+                    .get_mut(trial)
+                    .ok_or_else(|| format!("unknown trial {trial}"))?;
+                if t.status != Status::Pending {
+                    return Err(format!("lease of {trial}, which is not pending"));
+                }
+                t.attempts = *attempt;
+                t.status = Status::Leased {
+                    lease_id: lease_id.clone(),
+                    worker: worker.clone(),
+                    expires_unix_ms: *expires_unix_ms,
+                };
+                Ok(())
+            }
+            Event::Renewed {
+                trial,
+                lease_id,
+                expires_unix_ms,
+            } => {
+                if !self.leased_under(trial, lease_id) {
+                    return Err(format!(
+                        "renewal of {lease_id}, which does not hold {trial}"
+                    ));
+                }
+                if let Some(TrialState {
+                    status:
+                        Status::Leased {
+                            expires_unix_ms: e, ..
+                        },
+                    ..
+                }) = self.trials.get_mut(trial)
+                {
+                    *e = *expires_unix_ms;
+                }
+                Ok(())
+            }
+            Event::Returned {
+                trial,
+                lease_id,
+                reason,
+            } => {
+                if !self.leased_under(trial, lease_id) {
+                    return Err(format!("return of {lease_id}, which does not hold {trial}"));
+                }
+                let t = self
+                    .trials
+                    .get_mut(trial)
+                    .ok_or_else(|| format!("unknown trial {trial}"))?;
+                t.history.push(reason.clone());
+                t.status = Status::Pending;
+                Ok(())
+            }
+            Event::Done {
+                trial,
+                lease_id,
+                worker,
+                score,
+                curve,
+            } => {
+                if !self.leased_under(trial, lease_id) {
+                    return Err(format!("result of {lease_id}, which does not hold {trial}"));
+                }
+                let t = self
+                    .trials
+                    .get_mut(trial)
+                    .ok_or_else(|| format!("unknown trial {trial}"))?;
+                t.status = Status::Done {
+                    worker: worker.clone(),
+                    score: *score,
+                    curve: curve.clone(),
+                };
+                Ok(())
+            }
+            Event::Failed {
+                trial,
+                lease_id,
+                reason,
+            } => {
+                if !self.leased_under(trial, lease_id) {
+                    return Err(format!(
+                        "failure of {lease_id}, which does not hold {trial}"
+                    ));
+                }
+                let t = self
+                    .trials
+                    .get_mut(trial)
+                    .ok_or_else(|| format!("unknown trial {trial}"))?;
+                t.history.push(reason.clone());
+                t.status = Status::Failed {
+                    reason: format!("{} attempts: {}", t.attempts, t.history.join("; ")),
+                };
+                Ok(())
+            }
+        }
+    }
+
+    /// A lease for `worker` on the first pending trial, if any.
+    pub fn lease(&self, worker: &Id, now_ms: u64) -> Option<Event> {
+        let id = self.order.iter().find(|id| {
+            self.trials
+                .get(*id)
+                .is_some_and(|t| t.status == Status::Pending)
+        })?;
+        let t = &self.trials[id];
+        let attempt = t.attempts + 1;
+        Some(Event::Leased {
+            trial: id.clone(),
+            lease_id: Id::new(format!("{id}-a{attempt}")).ok()?,
+            worker: worker.clone(),
+            attempt,
+            expires_unix_ms: now_ms + self.lease_ms,
+        })
+    }
+
+    /// The wire form of a `Leased` event.
+    pub fn lease_message(&self, ev: &Event) -> Option<Lease> {
+        let Event::Leased {
+            trial,
+            lease_id,
+            worker,
+            attempt,
+            expires_unix_ms,
+        } = ev
+        else {
+            return None;
+        };
+        Some(Lease {
+            lease_id: lease_id.clone(),
+            worker_id: worker.clone(),
+            trial: self.trials.get(trial)?.spec.clone(),
+            attempt: *attempt,
+            expires_unix_ms: *expires_unix_ms,
+        })
+    }
+
+    fn find_lease(&self, lease: &Id) -> Option<(&Id, &Id)> {
+        self.trials.iter().find_map(|(id, t)| match &t.status {
+            Status::Leased {
+                lease_id, worker, ..
+            } if lease_id == lease => Some((id, worker)),
+            _ => None,
+        })
+    }
+
+    /// Extends `lease` held by `worker`.
+    pub fn renew(
+        &self,
+        lease: &Id,
+        worker: &Id,
+        now_ms: u64,
+    ) -> std::result::Result<Event, String> {
+        match self.find_lease(lease) {
+            Some((trial, w)) if w == worker => Ok(Event::Renewed {
+                trial: trial.clone(),
+                lease_id: lease.clone(),
+                expires_unix_ms: now_ms + self.lease_ms,
+            }),
+            Some(_) => Err(format!("lease {lease} belongs to another worker")),
+            None => Err(format!(
+                "lease {lease} is not held (expired, or the trial was returned)"
+            )),
+        }
+    }
+
+    fn end_attempt(&self, trial: &Id, lease: &Id, reason: String) -> Event {
+        let attempts = self.trials.get(trial).map_or(0, |t| t.attempts);
+        if attempts >= self.max_attempts {
+            Event::Failed {
+                trial: trial.clone(),
+                lease_id: lease.clone(),
+                reason,
+            }
+        } else {
+            Event::Returned {
+                trial: trial.clone(),
+                lease_id: lease.clone(),
+                reason,
+            }
+        }
+    }
+
+    /// What a worker's report means; stale reports (a lease no longer held) are refused.
+    pub fn report(&self, r: &TrialResult) -> std::result::Result<Event, String> {
+        if !self.leased_under(&r.trial_id, &r.lease_id) {
+            return Err(format!(
+                "result for {} under lease {}, which does not hold it",
+                r.trial_id, r.lease_id
+            ));
+        }
+        Ok(match &r.outcome {
+            TrialOutcome::Done { score, curve } => Event::Done {
+                trial: r.trial_id.clone(),
+                lease_id: r.lease_id.clone(),
+                worker: r.worker_id.clone(),
+                score: *score,
+                curve: curve.clone(),
+            },
+            TrialOutcome::Failed { reason } => self.end_attempt(
+                &r.trial_id,
+                &r.lease_id,
+                format!("worker {} reported: {reason}", r.worker_id),
+            ),
+        })
+    }
+
+    /// The trials of a worker that disappeared.
+    pub fn worker_gone(&self, worker: &Id) -> Vec<Event> {
+        self.trials
+            .iter()
+            .filter_map(|(id, t)| match &t.status {
+                Status::Leased {
+                    lease_id,
+                    worker: w,
+                    ..
+                } if w == worker => {
+                    Some(self.end_attempt(id, lease_id, format!("worker {worker} disappeared")))
+                }
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Leases past their expiry.
+    pub fn expire(&self, now_ms: u64) -> Vec<Event> {
+        self.trials
+            .iter()
+            .filter_map(|(id, t)| match &t.status {
+                Status::Leased {
+                    lease_id,
+                    worker,
+                    expires_unix_ms,
+                } if *expires_unix_ms <= now_ms => Some(self.end_attempt(
+                    id,
+                    lease_id,
+                    format!("lease of worker {worker} expired"),
+                )),
+                _ => None,
+            })
+            .collect()
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.trials
+            .values()
+            .all(|t| matches!(t.status, Status::Done { .. } | Status::Failed { .. }))
+    }
+
+    pub fn progress(&self) -> SweepProgress {
+        let mut p = SweepProgress {
+            sweep_id: self.sweep.clone(),
+            total: self.trials.len() as u32,
+            pending: 0,
+            leased: 0,
+            done: 0,
+            failed: 0,
+            best_trial: None,
+            best_score: None,
+            eta_s: None,
+        };
+        for (id, t) in &self.trials {
+            match &t.status {
+                Status::Pending => p.pending += 1,
+                Status::Leased { .. } => p.leased += 1,
+                Status::Failed { .. } => p.failed += 1,
+                Status::Done { score, .. } => {
+                    p.done += 1;
+                    if p.best_score.is_none_or(|b| *score > b) {
+                        p.best_score = Some(*score);
+                        p.best_trial = Some(id.clone());
+                    }
+                }
+            }
+        }
+        p
+    }
+}
+
+/// The append-only journal: one JSON event per line, each synced to disk before
+/// [`Journal::append`] returns.
+#[derive(Debug)]
+pub struct Journal {
+    path: PathBuf,
+    file: File,
+}
+
+fn jerr(path: &Path, problem: impl Into<String>) -> SweepError {
+    SweepError::Journal {
+        file: path.display().to_string(),
+        problem: problem.into(),
+    }
+}
+
+impl Journal {
+    /// Starts a new journal with its `Created` event; refuses to overwrite one.
+    pub fn create(path: &Path, created: &Event) -> Result<(Self, SweepState)> {
+        let state = SweepState::from_created(created)
+            .ok_or_else(|| jerr(path, "the first event must be `created`"))?;
+        let file = std::fs::OpenOptions::new()
+            .create_new(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| {
+                if e.kind() == std::io::ErrorKind::AlreadyExists {
+                    jerr(
+                        path,
+                        "already exists: this sweep was started before; use `resume`",
+                    )
+                } else {
+                    jerr(path, e.to_string())
+                }
+            })?;
+        let mut j = Self {
+            path: path.to_owned(),
+            file,
+        };
+        j.append(created)?;
+        Ok((j, state))
+    }
+
+    /// Replays a journal. A last line cut short by a crash mid-write (no newline) is dropped
+    /// and truncated away; any other bad line is an error.
+    pub fn open(path: &Path) -> Result<(Self, SweepState)> {
+        let f = File::open(path).map_err(|e| jerr(path, e.to_string()))?;
+        let mut state: Option<SweepState> = None;
+        let mut good_len = 0u64;
+        let mut reader = BufReader::new(f);
+        let mut line = String::new();
+        let mut n = 0;
+        loop {
+            line.clear();
+            let read = reader
+                .read_line(&mut line)
+                .map_err(|e| jerr(path, e.to_string()))?;
+            if read == 0 {
+                break;
+            }
+            n += 1;
+            if !line.ends_with('\n') {
+                tracing::warn!(journal = %path.display(), line = n, "dropping a torn last line");
+                break;
+            }
+            let ev: Event = serde_json::from_str(line.trim_end())
+                .map_err(|e| jerr(path, format!("line {n}: {e}")))?;
+            match &mut state {
+                None => {
+                    state = Some(
+                        SweepState::from_created(&ev)
+                            .ok_or_else(|| jerr(path, "line 1 is not a `created` event"))?,
+                    );
+                }
+                Some(s) => s
+                    .apply(&ev)
+                    .map_err(|e| jerr(path, format!("line {n}: {e}")))?,
+            }
+            good_len += read as u64;
+        }
+        let state = state.ok_or_else(|| jerr(path, "empty journal"))?;
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(path)
+            .map_err(|e| jerr(path, e.to_string()))?;
+        file.set_len(good_len)
+            .map_err(|e| jerr(path, e.to_string()))?;
+        Ok((
+            Self {
+                path: path.to_owned(),
+                file,
+            },
+            state,
+        ))
+    }
+
+    /// Writes one event and waits until it is on disk.
+    pub fn append(&mut self, ev: &Event) -> Result<()> {
+        let mut line = serde_json::to_string(ev).map_err(|e| jerr(&self.path, e.to_string()))?;
+        line.push('\n');
+        self.file
+            .write_all(line.as_bytes())
+            .and_then(|()| self.file.sync_data())
+            .map_err(|e| jerr(&self.path, e.to_string()))
+    }
+
+    /// Journals `ev`, then applies it to `state`.
+    pub fn commit(&mut self, state: &mut SweepState, ev: &Event) -> Result<()> {
+        // Check first that it applies, so the journal never holds an event replay rejects.
+        let mut probe = state.clone();
+        probe.apply(ev).map_err(|e| jerr(&self.path, e))?;
+        self.append(ev)?;
+        *state = probe;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeSet;
+
+    fn id(s: &str) -> Id {
+        Id::new(s).unwrap()
+    }
+
+    fn created(n: usize, max_attempts: u32) -> Event {
+        Event::Created {
+            sweep: id("sw"),
+            trials: (0..n)
+                .map(|i| TrialSpec {
+                    sweep_id: id("sw"),
+                    trial_id: id(&format!("c{i:03}-s0")),
+                    seed: 0,
+                    params: BTreeMap::new(),
+                })
+                .collect(),
+            max_attempts,
+            lease_ms: 1000,
+        }
+    }
+
+    fn done(lease: &Event, score: f64) -> TrialResult {
+        let Event::Leased {
+            trial,
+            lease_id,
+            worker,
+            ..
+        } = lease
+        else {
+            panic!()
+        };
+        TrialResult {
+            sweep_id: id("sw"),
+            trial_id: trial.clone(),
+            lease_id: lease_id.clone(),
+            worker_id: worker.clone(),
+            outcome: TrialOutcome::Done {
+                score,
+                curve: vec![(0, score)],
+            },
+        }
+    }
+
+    #[test]
+    fn leases_are_exclusive_and_done_is_final() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("journal.jsonl");
+        let (mut j, mut s) = Journal::create(&path, &created(3, 2)).unwrap();
+        let (a, b) = (id("wa"), id("wb"));
+        let la = s.lease(&a, 0).unwrap();
+        j.commit(&mut s, &la).unwrap();
+        let lb = s.lease(&b, 0).unwrap();
+        j.commit(&mut s, &lb).unwrap();
+        assert_ne!(la, lb);
+        // Committing a second lease of a leased trial is refused.
+        assert!(j.commit(&mut s, &la).is_err());
+        let r = s.report(&done(&la, 0.5)).unwrap();
+        j.commit(&mut s, &r).unwrap();
+        // A stale duplicate report is refused.
+        assert!(s.report(&done(&la, 0.9)).is_err());
+        let lc = s.lease(&a, 10).unwrap();
+        j.commit(&mut s, &lc).unwrap();
+        assert_eq!(s.lease(&a, 10), None, "nothing pending");
+        let p = s.progress();
+        assert_eq!((p.pending, p.leased, p.done, p.failed), (0, 2, 1, 0));
+        // Replaying the journal gives the same state.
+        drop(j);
+        let (_, replayed) = Journal::open(&path).unwrap();
+        assert_eq!(replayed, s);
+        // A journal cannot be created twice.
+        assert!(
+            Journal::create(&path, &created(3, 2))
+                .unwrap_err()
+                .to_string()
+                .contains("resume")
+        );
+    }
+
+    #[test]
+    fn lost_workers_and_failures_cost_attempts_then_fail() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut j, mut s) = Journal::create(&dir.path().join("j.jsonl"), &created(1, 3)).unwrap();
+        let w = id("w");
+        // Attempt 1: the worker disappears.
+        let l = s.lease(&w, 0).unwrap();
+        j.commit(&mut s, &l).unwrap();
+        for ev in s.worker_gone(&w) {
+            assert!(matches!(ev, Event::Returned { .. }));
+            j.commit(&mut s, &ev).unwrap();
+        }
+        // Attempt 2: the lease expires (renewed once first).
+        let l = s.lease(&w, 100).unwrap();
+        j.commit(&mut s, &l).unwrap();
+        let Event::Leased { lease_id, .. } = &l else {
+            panic!()
+        };
+        let r = s.renew(lease_id, &w, 500).unwrap();
+        j.commit(&mut s, &r).unwrap();
+        assert!(s.expire(1400).is_empty(), "renewed until 1500");
+        assert!(s.renew(lease_id, &id("other"), 600).is_err());
+        for ev in s.expire(1500) {
+            j.commit(&mut s, &ev).unwrap();
+        }
+        assert!(
+            s.renew(lease_id, &w, 1600).is_err(),
+            "an expired lease cannot be renewed"
+        );
+        // Attempt 3: the worker reports a failure; no attempts left.
+        let l = s.lease(&w, 2000).unwrap();
+        j.commit(&mut s, &l).unwrap();
+        let Event::Leased {
+            trial, lease_id, ..
+        } = &l
+        else {
+            panic!()
+        };
+        let ev = s
+            .report(&TrialResult {
+                sweep_id: id("sw"),
+                trial_id: trial.clone(),
+                lease_id: lease_id.clone(),
+                worker_id: w.clone(),
+                outcome: TrialOutcome::Failed {
+                    reason: "diverged".into(),
+                },
+            })
+            .unwrap();
+        j.commit(&mut s, &ev).unwrap();
+        let t = &s.trials[trial];
+        let Status::Failed { reason } = &t.status else {
+            panic!("{:?}", t.status)
+        };
+        assert!(
+            reason.contains("3 attempts")
+                && reason.contains("disappeared")
+                && reason.contains("expired")
+                && reason.contains("diverged"),
+            "{reason}"
+        );
+        assert!(s.is_finished());
+        assert_eq!(s.lease(&w, 3000), None);
+    }
+
+    #[test]
+    fn torn_last_line_is_dropped_and_garbage_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("j.jsonl");
+        let (mut j, mut s) = Journal::create(&path, &created(2, 2)).unwrap();
+        let l = s.lease(&id("w"), 0).unwrap();
+        j.commit(&mut s, &l).unwrap();
+        drop(j);
+        // A crash mid-append leaves half a line.
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap();
+        f.write_all(b"{\"event\":\"leased\",\"tri").unwrap();
+        drop(f);
+        let (mut j, mut s2) = Journal::open(&path).unwrap();
+        assert_eq!(s2, s);
+        // Appends continue cleanly after the truncation.
+        let l2 = s2.lease(&id("w2"), 0).unwrap();
+        j.commit(&mut s2, &l2).unwrap();
+        drop(j);
+        let (_, s3) = Journal::open(&path).unwrap();
+        assert_eq!(s3, s2);
+        let leased: BTreeSet<_> = s3
+            .trials
+            .values()
+            .filter(|t| matches!(t.status, Status::Leased { .. }))
+            .map(|t| t.spec.trial_id.clone())
+            .collect();
+        assert_eq!(leased.len(), 2);
+        // A garbage line in the middle is an error naming the line.
+        std::fs::write(
+            &path,
+            format!(
+                "{}\nnot json\n",
+                serde_json::to_string(&created(1, 1)).unwrap()
+            ),
+        )
+        .unwrap();
+        let e = Journal::open(&path).unwrap_err().to_string();
+        assert!(e.contains("line 2"), "{e}");
+    }
+}
