@@ -5,6 +5,7 @@
 //! - [`state`]: every trial's state (pending / leased / done / failed after n attempts) and
 //!   the leasing rules, replayed from and written to an append-only journal.
 
+pub mod report;
 pub mod spec;
 pub mod state;
 
