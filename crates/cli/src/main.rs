@@ -64,8 +64,10 @@ enum Command {
     Plot(nodes::PlotArgs),
     /// Benchmark evaluation episodes/s with 1 vs 2 evaluator nodes and snapshot→evaluation latency.
     BenchEval(eval_bench::BenchEvalArgs),
-    /// Sweeps: `plan` validates a sweep file and lists its trials.
+    /// Sweeps: `plan` (dry run), `start` and `resume` (the coordinator).
     Sweep(sweep::SweepArgs),
+    /// A sweep worker: runs the coordinator's trials as learner runs.
+    Worker(sweep::WorkerArgs),
     /// Score runs from their evaluations (mean of the last 5) and write the result file.
     Summarize(summarize::SummarizeArgs),
 }
@@ -119,6 +121,7 @@ fn main() -> Result<()> {
         Command::Plot(a) => nodes::plot(a),
         Command::BenchEval(a) => eval_bench::bench_eval(a),
         Command::Sweep(a) => sweep::sweep(a),
+        Command::Worker(a) => sweep::worker(a),
         Command::Bc(a) => train::bc(a),
         Command::Router(a) => router(a),
         Command::BenchLearner(a) => learner_bench::bench_learner(a),

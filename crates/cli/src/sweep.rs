@@ -1,9 +1,10 @@
-//! `mcp sweep …`: sweeps. For now `plan`: validate a sweep file and print its trials (the
-//! dry run); the coordinator and workers are the rest of issue 5.
+//! `mcp sweep …` (plan, start, resume: the coordinator) and `mcp worker`.
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use mcp_sweep::coordinator::{self, CoordinatorConfig};
 use mcp_sweep::spec::SweepSpec;
+use mcp_sweep::worker::WorkerConfig;
 use std::path::PathBuf;
 
 #[derive(Args, Debug)]
@@ -12,8 +13,41 @@ pub struct SweepArgs {
     command: SweepCommand,
 }
 
+#[derive(Args, Debug)]
+struct CoordArgs {
+    /// The sweep's directory (journal, spec copy, results; default `sweeps/<id>`).
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Be the zenoh router, listening here (e.g. `tcp/0.0.0.0:7447`).
+    #[arg(long, conflicts_with = "router")]
+    listen: Option<String>,
+    /// Join an existing router instead.
+    #[arg(long)]
+    router: Option<String>,
+    /// Lease length; workers renew every third of it.
+    #[arg(long, default_value_t = 30_000)]
+    lease_ms: u64,
+    /// Attempts per trial before it is failed.
+    #[arg(long, default_value_t = 3)]
+    max_attempts: u32,
+    /// Exit when every trial is done or failed.
+    #[arg(long)]
+    exit_when_finished: bool,
+}
+
 #[derive(Subcommand, Debug)]
 enum SweepCommand {
+    /// Start a sweep: the coordinator (journal in its directory; refused if one exists).
+    Start {
+        spec: PathBuf,
+        #[command(flatten)]
+        coord: CoordArgs,
+    },
+    /// Continue the sweep journaled in `--dir` after the coordinator stopped or was killed.
+    Resume {
+        #[command(flatten)]
+        coord: CoordArgs,
+    },
     /// Validate a sweep file and print the trials it expands to (nothing runs).
     Plan {
         /// The sweep file (TOML; see crates/sweep/src/spec.rs).
@@ -24,8 +58,38 @@ enum SweepCommand {
     },
 }
 
+fn coord_config(c: CoordArgs, default_dir: Option<PathBuf>) -> Result<CoordinatorConfig> {
+    let dir = c.dir.or(default_dir).context("give --dir")?;
+    if c.listen.is_none() && c.router.is_none() {
+        anyhow::bail!("give --listen (be the router) or --router (join one)");
+    }
+    Ok(CoordinatorConfig {
+        router: c.router,
+        listen: c.listen,
+        dir,
+        lease_ms: c.lease_ms,
+        max_attempts: c.max_attempts,
+        exit_when_finished: c.exit_when_finished,
+    })
+}
+
 pub fn sweep(a: SweepArgs) -> Result<()> {
     match a.command {
+        SweepCommand::Start { spec, coord } => {
+            let text = std::fs::read_to_string(&spec)
+                .with_context(|| format!("reading {}", spec.display()))?;
+            let s = SweepSpec::parse(&text, &spec.display().to_string())?;
+            let cfg = coord_config(coord, Some(PathBuf::from("sweeps").join(s.id.as_str())))?;
+            let stop = mcp_bus::shutdown_flag()?;
+            coordinator::start(&s, &text, &cfg, stop)?;
+            Ok(())
+        }
+        SweepCommand::Resume { coord } => {
+            let cfg = coord_config(coord, None)?;
+            let stop = mcp_bus::shutdown_flag()?;
+            coordinator::resume(&cfg, stop)?;
+            Ok(())
+        }
         SweepCommand::Plan { spec, json } => {
             let s = SweepSpec::load(&spec)?;
             if json {
@@ -55,4 +119,48 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
             Ok(())
         }
     }
+}
+
+#[derive(Args, Debug)]
+pub struct WorkerArgs {
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    router: String,
+    /// The sweep to take trials from.
+    #[arg(long)]
+    sweep: String,
+    #[arg(long)]
+    id: Option<String>,
+    /// Where trial runs and preference files go (default `sweeps/<sweep>`).
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Trials run at once on this machine.
+    #[arg(long, default_value_t = 1)]
+    concurrent: usize,
+    /// Threads per trial's learner (default: the cores divided by --concurrent).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Seconds to wait for a finished run's evaluations before failing the trial.
+    #[arg(long, default_value_t = 1800)]
+    eval_timeout_s: u64,
+}
+
+pub fn worker(a: WorkerArgs) -> Result<()> {
+    let sweep = mcp_proto::keys::Id::new(&a.sweep).context("--sweep")?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cfg = WorkerConfig {
+        router: a.router,
+        dir: a
+            .dir
+            .unwrap_or_else(|| PathBuf::from("sweeps").join(sweep.as_str())),
+        sweep,
+        id: a.id,
+        concurrent: a.concurrent.max(1),
+        threads_per_trial: a.threads.unwrap_or((cores / a.concurrent.max(1)).max(1)),
+        mcp_bin: std::env::current_exe().context("locating the mcp binary")?,
+        eval_timeout: std::time::Duration::from_secs(a.eval_timeout_s),
+    };
+    let stop = mcp_bus::shutdown_flag()?;
+    let n = mcp_sweep::worker::run(&cfg, stop)?;
+    println!("worker done: {n} trials finished");
+    Ok(())
 }

@@ -63,6 +63,11 @@ pub struct TrainArgs {
     /// Stop (as if killed) after this many steps of this process — for tests of `--resume`.
     #[arg(long, hide = true)]
     pub stop_after: Option<u64>,
+    /// Exit at once when stdin reaches EOF: a sweep worker holds the other end, so its
+    /// learner dies with it (even by SIGKILL) instead of training on as an orphan. The last
+    /// checkpoint stays valid.
+    #[arg(long, hide = true)]
+    pub exit_with_stdin: bool,
 }
 
 /// A bar with rate, ETA and a message for the key losses.
@@ -187,6 +192,14 @@ pub fn snapshot_path(dir: &Path, step: u64) -> PathBuf {
 
 pub fn train(a: TrainArgs) -> Result<()> {
     let t0 = Instant::now();
+    if a.exit_with_stdin {
+        std::thread::spawn(|| {
+            let mut sink = Vec::new();
+            let _ = std::io::Read::read_to_end(&mut std::io::stdin(), &mut sink);
+            eprintln!("learner: stdin closed (its worker is gone); exiting");
+            std::process::exit(3);
+        });
+    }
     let task = task_of(&a)?;
     let dir = a.run_dir.clone();
     std::fs::create_dir_all(dir.join("snapshots"))
@@ -441,6 +454,7 @@ pub fn bc(a: BcArgs) -> Result<()> {
         router: None,
         linger: 0,
         stop_after: None,
+        exit_with_stdin: false,
     };
     let task = task_of(&targs)?;
     let dataset = Dataset::load(&a.data)?;

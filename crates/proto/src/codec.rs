@@ -32,10 +32,11 @@ pub enum MessageKind {
     TrialResult = 9,
     SweepProgress = 10,
     Heartbeat = 11,
+    ResultAck = 12,
 }
 
 impl MessageKind {
-    const ALL: [MessageKind; 11] = [
+    const ALL: [MessageKind; 12] = [
         MessageKind::PolicySnapshot,
         MessageKind::TrainingMetrics,
         MessageKind::EvalRequest,
@@ -47,6 +48,7 @@ impl MessageKind {
         MessageKind::TrialResult,
         MessageKind::SweepProgress,
         MessageKind::Heartbeat,
+        MessageKind::ResultAck,
     ];
 
     pub fn name(self) -> &'static str {
@@ -62,6 +64,7 @@ impl MessageKind {
             MessageKind::TrialResult => "trial_result",
             MessageKind::SweepProgress => "sweep_progress",
             MessageKind::Heartbeat => "heartbeat",
+            MessageKind::ResultAck => "result_ack",
         }
     }
 
@@ -107,6 +110,7 @@ message!(LeaseReply);
 message!(TrialResult, validated);
 message!(SweepProgress, validated);
 message!(Heartbeat);
+message!(ResultAck);
 
 fn config() -> impl bincode::config::Config {
     bincode::config::standard().with_limit::<DECODE_LIMIT>()

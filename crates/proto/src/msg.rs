@@ -250,6 +250,14 @@ pub struct TrialResult {
     pub outcome: TrialOutcome,
 }
 
+/// The coordinator's answer to a [`TrialResult`] (sent as a query): the result is in its
+/// journal, or it was refused (a stale lease) and must not be sent again.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ResultAck {
+    Recorded,
+    Refused { reason: String },
+}
+
 /// Live progress of a sweep (JSON).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SweepProgress {

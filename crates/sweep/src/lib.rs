@@ -5,9 +5,11 @@
 //! - [`state`]: every trial's state (pending / leased / done / failed after n attempts) and
 //!   the leasing rules, replayed from and written to an append-only journal.
 
+pub mod coordinator;
 pub mod report;
 pub mod spec;
 pub mod state;
+pub mod worker;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SweepError {
@@ -15,6 +17,10 @@ pub enum SweepError {
     Spec { file: String, problem: String },
     #[error("journal {file}: {problem}")]
     Journal { file: String, problem: String },
+    #[error(transparent)]
+    Bus(#[from] mcp_bus::BusError),
+    #[error("{0}")]
+    Node(String),
     #[error("{}: {source}", path.display())]
     Io {
         path: std::path::PathBuf,

@@ -1,0 +1,398 @@
+//! The sweep coordinator node: owns the journal, answers lease requests and trial results
+//! (both as zenoh queries, answered only after the journal holds the change), watches the
+//! workers' liveliness, expires leases, publishes progress, and writes the results when
+//! every trial is done or failed.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, RecvTimeoutError};
+use std::time::{Duration, Instant};
+
+use mcp_bus::unix_ms;
+use mcp_proto::codec;
+use mcp_proto::keys::{self, Id, NodeRole};
+use mcp_proto::msg::{LeaseReply, LeaseRequest, ResultAck, TrialResult};
+use zenoh::Wait;
+use zenoh::query::Query;
+use zenoh::sample::SampleKind;
+
+use crate::report::{per_config, pivot_markdown, results_json, trials_csv};
+use crate::spec::SweepSpec;
+use crate::state::{Event, Journal, SweepState};
+use crate::{Result, SweepError};
+
+#[derive(Debug, Clone)]
+pub struct CoordinatorConfig {
+    /// Join this router; `None` with `listen`: be the router.
+    pub router: Option<String>,
+    pub listen: Option<String>,
+    /// The sweep's directory: `journal.jsonl`, `spec.toml`, results.
+    pub dir: PathBuf,
+    pub lease_ms: u64,
+    pub max_attempts: u32,
+    /// Exit once every trial is done or failed.
+    pub exit_when_finished: bool,
+}
+
+enum Ev {
+    Lease(Query),
+    Result(Query),
+    WorkerAlive(Id),
+    WorkerGone(Id),
+}
+
+fn bus_err(op: &'static str, key: &str, e: impl std::fmt::Display) -> SweepError {
+    SweepError::Node(format!("zenoh {op} on `{key}`: {e}"))
+}
+
+/// Starts a new sweep from `spec` in `cfg.dir` (refused if the directory already holds one).
+pub fn start(
+    spec: &SweepSpec,
+    spec_text: &str,
+    cfg: &CoordinatorConfig,
+    stop: Arc<AtomicBool>,
+) -> Result<SweepState> {
+    std::fs::create_dir_all(&cfg.dir).map_err(|source| SweepError::Io {
+        path: cfg.dir.clone(),
+        source,
+    })?;
+    let created = Event::Created {
+        sweep: spec.id.clone(),
+        trials: spec.trials.iter().map(|t| t.to_spec(&spec.id)).collect(),
+        max_attempts: cfg.max_attempts,
+        lease_ms: cfg.lease_ms,
+    };
+    let (journal, state) = Journal::create(&cfg.dir.join("journal.jsonl"), &created)?;
+    let spec_path = cfg.dir.join("spec.toml");
+    std::fs::write(&spec_path, spec_text).map_err(|source| SweepError::Io {
+        path: spec_path,
+        source,
+    })?;
+    serve(journal, state, spec.varying.clone(), cfg, stop, false)
+}
+
+/// Continues the sweep journaled in `cfg.dir`.
+pub fn resume(cfg: &CoordinatorConfig, stop: Arc<AtomicBool>) -> Result<SweepState> {
+    let (journal, state) = Journal::open(&cfg.dir.join("journal.jsonl"))?;
+    let varying = SweepSpec::load(&cfg.dir.join("spec.toml"))
+        .map(|s| s.varying)
+        .unwrap_or_default();
+    serve(journal, state, varying, cfg, stop, true)
+}
+
+fn serve(
+    mut journal: Journal,
+    mut state: SweepState,
+    varying: Vec<String>,
+    cfg: &CoordinatorConfig,
+    stop: Arc<AtomicBool>,
+    resumed: bool,
+) -> Result<SweepState> {
+    let session = match (&cfg.listen, &cfg.router) {
+        (Some(l), _) => mcp_bus::open_router(l)?,
+        (None, Some(r)) => mcp_bus::open_client(r)?,
+        (None, None) => {
+            return Err(bus_err(
+                "open",
+                "",
+                "give a router to join or an endpoint to listen on",
+            ));
+        }
+    };
+    let sweep = state.sweep.clone();
+    let (tx, rx) = mpsc::channel::<Ev>();
+    let lease_key = keys::lease_request(&sweep);
+    let result_key = keys::all_trial_results(&sweep);
+    let mut queryables = Vec::new();
+    for (key, is_lease) in [(&lease_key, true), (&result_key, false)] {
+        let tx = tx.clone();
+        queryables.push(
+            session
+                .declare_queryable(key)
+                .callback(move |q| {
+                    let _ = tx.send(if is_lease {
+                        Ev::Lease(q)
+                    } else {
+                        Ev::Result(q)
+                    });
+                })
+                .wait()
+                .map_err(|e| bus_err("declare_queryable", key, e))?,
+        );
+    }
+    let alive_key = keys::all_alive(NodeRole::Worker);
+    let _alive = {
+        let tx = tx.clone();
+        session
+            .liveliness()
+            .declare_subscriber(&alive_key)
+            .history(true)
+            .callback(move |s| {
+                if let Some(id) = s
+                    .key_expr()
+                    .as_str()
+                    .rsplit('/')
+                    .next()
+                    .and_then(|n| Id::new(n).ok())
+                {
+                    let _ = tx.send(match s.kind() {
+                        SampleKind::Put => Ev::WorkerAlive(id),
+                        SampleKind::Delete => Ev::WorkerGone(id),
+                    });
+                }
+            })
+            .wait()
+            .map_err(|e| bus_err("liveliness subscribe", &alive_key, e))?
+    };
+    let me = mcp_bus::default_node_id("coordinator");
+    let _token = mcp_bus::declare_alive(&session, NodeRole::Coordinator, &me)?;
+    drop(tx);
+    let p = state.progress();
+    println!(
+        "sweep {sweep}{}: {} trials ({} done, {} failed, {} leased, {} pending); journal {}",
+        if resumed { " resumed" } else { "" },
+        p.total,
+        p.done,
+        p.failed,
+        p.leased,
+        p.pending,
+        cfg.dir.join("journal.jsonl").display()
+    );
+    let t0 = Instant::now();
+    let done_at_start = p.done + p.failed;
+    let mut alive: BTreeSet<Id> = BTreeSet::new();
+    // After a restart, leases whose workers are not alive are returned once the liveliness
+    // history has arrived; live workers keep theirs and go on renewing.
+    let mut reconcile_at = resumed.then(|| Instant::now() + Duration::from_secs(2));
+    let mut last_progress = Instant::now() - Duration::from_secs(60);
+    let commit = |journal: &mut Journal, state: &mut SweepState, ev: &Event| -> Result<()> {
+        journal.commit(state, ev)?;
+        tracing::debug!(event = ?ev, "journaled");
+        Ok(())
+    };
+    loop {
+        if stop.load(Ordering::SeqCst) {
+            println!(
+                "coordinator stopping; resume with `mcp sweep resume --dir {}`",
+                cfg.dir.display()
+            );
+            break;
+        }
+        match rx.recv_timeout(Duration::from_millis(200)) {
+            Ok(Ev::Lease(q)) => {
+                let reply = match q
+                    .payload()
+                    .map(|p| codec::decode::<LeaseRequest>(&p.to_bytes()))
+                {
+                    Some(Ok(req)) if req.sweep_id == sweep => match req.renew {
+                        Some(lease) => match state.renew(&lease, &req.worker_id, unix_ms()) {
+                            Ok(ev) => {
+                                commit(&mut journal, &mut state, &ev)?;
+                                let Event::Renewed {
+                                    expires_unix_ms, ..
+                                } = ev
+                                else {
+                                    unreachable!()
+                                };
+                                LeaseReply::Renewed {
+                                    lease_id: lease,
+                                    expires_unix_ms,
+                                }
+                            }
+                            Err(reason) => LeaseReply::Rejected { reason },
+                        },
+                        None => match state.lease(&req.worker_id, unix_ms()) {
+                            Some(ev) => {
+                                commit(&mut journal, &mut state, &ev)?;
+                                alive.insert(req.worker_id.clone());
+                                match state.lease_message(&ev) {
+                                    Some(l) => {
+                                        println!(
+                                            "{}: leased to {} (attempt {})",
+                                            l.trial.trial_id, l.worker_id, l.attempt
+                                        );
+                                        LeaseReply::Granted(l)
+                                    }
+                                    None => LeaseReply::Rejected {
+                                        reason: "internal: no lease message".into(),
+                                    },
+                                }
+                            }
+                            None if state.is_finished() => LeaseReply::SweepFinished,
+                            None => LeaseReply::NoWork,
+                        },
+                    },
+                    Some(Ok(req)) => LeaseReply::Rejected {
+                        reason: format!(
+                            "this coordinator runs sweep {sweep}, not {}",
+                            req.sweep_id
+                        ),
+                    },
+                    Some(Err(e)) => LeaseReply::Rejected {
+                        reason: format!("undecodable lease request: {e}"),
+                    },
+                    None => LeaseReply::Rejected {
+                        reason: "a lease request needs a payload".into(),
+                    },
+                };
+                reply_bin(&q, &lease_key, &reply);
+            }
+            Ok(Ev::Result(q)) => {
+                let ack = match q
+                    .payload()
+                    .map(|p| codec::decode::<TrialResult>(&p.to_bytes()))
+                {
+                    Some(Ok(r)) => match state.report(&r) {
+                        Ok(ev) => {
+                            commit(&mut journal, &mut state, &ev)?;
+                            println!("{}: {}", r.trial_id, describe_end(&ev));
+                            ResultAck::Recorded
+                        }
+                        Err(reason) => {
+                            // A repeat of a result already recorded is acknowledged as such.
+                            // (the ack of the first copy was lost), so the worker stops retrying.
+                            let recorded = state.trials.get(&r.trial_id).is_some_and(|t| {
+                                matches!(&t.status, crate::state::Status::Done { worker, .. } if *worker == r.worker_id)
+                            });
+                            if recorded
+                                && matches!(r.outcome, mcp_proto::msg::TrialOutcome::Done { .. })
+                            {
+                                ResultAck::Recorded
+                            } else {
+                                ResultAck::Refused { reason }
+                            }
+                        }
+                    },
+                    Some(Err(e)) => ResultAck::Refused {
+                        reason: format!("undecodable result: {e}"),
+                    },
+                    None => ResultAck::Refused {
+                        reason: "a result needs a payload".into(),
+                    },
+                };
+                let key = q.key_expr().to_string();
+                reply_bin(&q, &key, &ack);
+            }
+            Ok(Ev::WorkerAlive(id)) => {
+                alive.insert(id);
+            }
+            Ok(Ev::WorkerGone(id)) => {
+                alive.remove(&id);
+                for ev in state.worker_gone(&id) {
+                    commit(&mut journal, &mut state, &ev)?;
+                    println!("worker {id} gone: {}", describe_end(&ev));
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        if reconcile_at.is_some_and(|t| Instant::now() >= t) {
+            reconcile_at = None;
+            let orphans: Vec<Id> = state
+                .trials
+                .values()
+                .filter_map(|t| match &t.status {
+                    crate::state::Status::Leased { worker, .. } if !alive.contains(worker) => {
+                        Some(worker.clone())
+                    }
+                    _ => None,
+                })
+                .collect();
+            for w in orphans {
+                for ev in state.worker_gone(&w) {
+                    commit(&mut journal, &mut state, &ev)?;
+                    println!(
+                        "after restart, worker {w} is not alive: {}",
+                        describe_end(&ev)
+                    );
+                }
+            }
+        }
+        for ev in state.expire(unix_ms()) {
+            commit(&mut journal, &mut state, &ev)?;
+            println!("{}", describe_end(&ev));
+        }
+        if last_progress.elapsed() >= Duration::from_secs(2) {
+            last_progress = Instant::now();
+            let mut p = state.progress();
+            let finished_now = (p.done + p.failed).saturating_sub(done_at_start);
+            if finished_now > 0 {
+                let per = t0.elapsed().as_secs_f64() / f64::from(finished_now);
+                p.eta_s = Some(per * f64::from(p.pending + p.leased));
+            }
+            if let Ok(b) = codec::encode_json(&p) {
+                let _ = session.put(keys::sweep_progress(&sweep), b).wait();
+            }
+        }
+        if state.is_finished() {
+            write_results(&cfg.dir, &state, &varying)?;
+            if cfg.exit_when_finished {
+                // Answer the workers' next requests with SweepFinished before leaving.
+                let until = Instant::now() + Duration::from_secs(3);
+                while Instant::now() < until {
+                    if let Ok(Ev::Lease(q)) = rx.recv_timeout(Duration::from_millis(100)) {
+                        reply_bin(&q, &lease_key, &LeaseReply::SweepFinished);
+                    }
+                }
+                break;
+            }
+        }
+    }
+    drop(queryables);
+    let _ = session.close().wait();
+    Ok(state)
+}
+
+fn describe_end(ev: &Event) -> String {
+    match ev {
+        Event::Done {
+            trial,
+            score,
+            worker,
+            ..
+        } => format!("{trial} done by {worker}: score {:.1} %", 100.0 * score),
+        Event::Returned { trial, reason, .. } => format!("{trial} back to pending ({reason})"),
+        Event::Failed { trial, reason, .. } => format!("{trial} FAILED ({reason})"),
+        other => format!("{other:?}"),
+    }
+}
+
+fn reply_bin<T: mcp_proto::Message>(q: &Query, key: &str, msg: &T) {
+    match codec::encode(msg) {
+        Ok(b) => {
+            if let Err(e) = q.reply(key, b).wait() {
+                tracing::warn!(%key, "reply failed: {e}");
+            }
+        }
+        Err(e) => tracing::warn!("encoding a reply: {e}"),
+    }
+}
+
+/// `results.md` (a pivot when one or two fields vary), `results.csv`, `results.json`.
+pub fn write_results(dir: &Path, state: &SweepState, varying: &[String]) -> Result<()> {
+    let results = per_config(state);
+    let mut md = format!("# Sweep {}\n\n", state.sweep);
+    let table = match varying {
+        [one] => pivot_markdown(&results, "task", one),
+        [a, b] => pivot_markdown(&results, a, b),
+        _ => Err("more than two varying fields: see results.csv".into()),
+    };
+    match table {
+        Ok(t) => md.push_str(&t),
+        Err(e) => md.push_str(&format!("({e})\n")),
+    }
+    let write = |name: &str, text: String| -> Result<()> {
+        let p = dir.join(name);
+        std::fs::write(&p, text).map_err(|source| SweepError::Io { path: p, source })
+    };
+    write("results.md", md.clone())?;
+    write("results.csv", trials_csv(state))?;
+    write(
+        "results.json",
+        serde_json::to_string_pretty(&results_json(&results)).unwrap_or_default(),
+    )?;
+    println!("{md}results in {}", dir.display());
+    Ok(())
+}

@@ -1,0 +1,440 @@
+//! The sweep worker node: takes trials from the coordinator one lease at a time (up to
+//! `concurrent` at once), runs each as an `mcp train` learner process on the bus (its
+//! snapshots are evaluated by the evaluator nodes), renews the lease while it runs, and
+//! reports the trial's score (mean of its last 5 evaluations) and curve, or its failure.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use mcp_proto::codec;
+use mcp_proto::keys::{self, Id, NodeRole};
+use mcp_proto::msg::{Lease, LeaseReply, LeaseRequest, ResultAck, TrialOutcome, TrialResult};
+use mcp_recorder::view::RunView;
+use zenoh::Wait;
+
+use crate::spec::value_text;
+use crate::{Result, SweepError};
+
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    pub router: String,
+    pub sweep: Id,
+    pub id: Option<String>,
+    /// Where trial run directories and generated preference files go.
+    pub dir: PathBuf,
+    /// Trials run at once on this machine.
+    pub concurrent: usize,
+    /// Threads each trial's learner may use (`RAYON_NUM_THREADS`: burn-flex's matmuls).
+    pub threads_per_trial: usize,
+    /// The `mcp` binary that runs trials.
+    pub mcp_bin: PathBuf,
+    /// How long to wait for a finished run's evaluations before failing the trial.
+    pub eval_timeout: Duration,
+}
+
+fn werr(problem: impl Into<String>) -> SweepError {
+    SweepError::Journal {
+        file: String::new(),
+        problem: problem.into(),
+    }
+}
+
+/// Asks the coordinator; `None` when nobody answered (the coordinator is down: retry later).
+fn ask<T: mcp_proto::Message>(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Vec<u8>,
+) -> Option<std::result::Result<T, String>> {
+    let replies = session
+        .get(key)
+        .payload(payload)
+        .timeout(Duration::from_secs(5))
+        .wait()
+        .ok()?;
+    let reply = replies.recv().ok()?;
+    Some(match reply.result() {
+        Ok(s) => codec::decode::<T>(&s.payload().to_bytes()).map_err(|e| e.to_string()),
+        Err(e) => Err(format!("{e:?}")),
+    })
+}
+
+/// Runs the worker until the sweep is finished or `stop` is set.
+pub fn run(cfg: &WorkerConfig, stop: Arc<AtomicBool>) -> Result<usize> {
+    let me = match &cfg.id {
+        Some(s) => Id::new(s.clone()).map_err(|e| werr(e.to_string()))?,
+        None => mcp_bus::default_node_id("worker"),
+    };
+    let session = mcp_bus::open_client(&cfg.router)?;
+    let _token = mcp_bus::declare_alive(&session, NodeRole::Worker, &me)?;
+    println!(
+        "worker {me} for sweep {} ({} trial(s) at once, {} threads each)",
+        cfg.sweep, cfg.concurrent, cfg.threads_per_trial
+    );
+    let finished = Arc::new(Mutex::new(0usize));
+    std::thread::scope(|scope| {
+        for slot in 0..cfg.concurrent.max(1) {
+            let (session, me, stop, finished) = (&session, &me, &stop, &finished);
+            scope.spawn(move || slot_loop(cfg, session, me, slot, stop, finished));
+        }
+    });
+    let _ = session.close().wait();
+    let n = *finished.lock().unwrap_or_else(|p| p.into_inner());
+    Ok(n)
+}
+
+fn slot_loop(
+    cfg: &WorkerConfig,
+    session: &zenoh::Session,
+    me: &Id,
+    slot: usize,
+    stop: &AtomicBool,
+    finished: &Mutex<usize>,
+) {
+    let key = keys::lease_request(&cfg.sweep);
+    while !stop.load(Ordering::SeqCst) {
+        let req = LeaseRequest {
+            sweep_id: cfg.sweep.clone(),
+            worker_id: me.clone(),
+            renew: None,
+        };
+        let Ok(bytes) = codec::encode(&req) else {
+            return;
+        };
+        match ask::<LeaseReply>(session, &key, bytes) {
+            None => std::thread::sleep(Duration::from_secs(2)), // coordinator down: retry
+            Some(Ok(LeaseReply::Granted(lease))) => {
+                println!(
+                    "[{slot}] {}: attempt {}",
+                    lease.trial.trial_id, lease.attempt
+                );
+                let outcome = run_trial(cfg, session, me, &lease, stop);
+                match outcome {
+                    Some(outcome) => {
+                        report(cfg, session, me, &lease, outcome, stop);
+                        *finished.lock().unwrap_or_else(|p| p.into_inner()) += 1;
+                    }
+                    None => println!(
+                        "[{slot}] {}: abandoned (lease lost or stopping)",
+                        lease.trial.trial_id
+                    ),
+                }
+            }
+            Some(Ok(LeaseReply::NoWork)) => std::thread::sleep(Duration::from_secs(2)),
+            Some(Ok(LeaseReply::SweepFinished)) => {
+                println!("[{slot}] sweep finished");
+                return;
+            }
+            Some(Ok(other)) => {
+                tracing::error!("coordinator refused: {other:?}");
+                std::thread::sleep(Duration::from_secs(5));
+            }
+            Some(Err(e)) => {
+                tracing::warn!("bad lease reply: {e}");
+                std::thread::sleep(Duration::from_secs(2));
+            }
+        }
+    }
+}
+
+/// Sends the outcome until the coordinator acknowledges it (it may be restarting).
+fn report(
+    cfg: &WorkerConfig,
+    session: &zenoh::Session,
+    me: &Id,
+    lease: &Lease,
+    outcome: TrialOutcome,
+    stop: &AtomicBool,
+) {
+    let r = TrialResult {
+        sweep_id: cfg.sweep.clone(),
+        trial_id: lease.trial.trial_id.clone(),
+        lease_id: lease.lease_id.clone(),
+        worker_id: me.clone(),
+        outcome,
+    };
+    let Ok(bytes) = codec::encode(&r) else { return };
+    let key = keys::trial_result(&cfg.sweep, &r.trial_id);
+    loop {
+        match ask::<ResultAck>(session, &key, bytes.clone()) {
+            Some(Ok(ResultAck::Recorded)) => {
+                println!("{}: reported", r.trial_id);
+                return;
+            }
+            Some(Ok(ResultAck::Refused { reason })) => {
+                println!("{}: result refused ({reason})", r.trial_id);
+                return;
+            }
+            _ if stop.load(Ordering::SeqCst) => return,
+            _ => std::thread::sleep(Duration::from_secs(2)),
+        }
+    }
+}
+
+fn param_str(lease: &Lease, k: &str) -> std::result::Result<String, String> {
+    lease
+        .trial
+        .params
+        .get(k)
+        .map(value_text)
+        .ok_or_else(|| format!("trial has no `{k}`"))
+}
+
+/// A child process killed when dropped.
+struct Learner(Child);
+
+impl Drop for Learner {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// The trial's preference file, sampled once per (data, n, flip, seed) and shared.
+fn prefs_file(
+    cfg: &WorkerConfig,
+    data: &str,
+    n: &str,
+    flip: &str,
+    seed: u64,
+) -> std::result::Result<PathBuf, String> {
+    let stem = Path::new(data)
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let dir = cfg.dir.join("prefs");
+    std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+    let path = dir.join(format!("{stem}-n{n}-flip{flip}-s{seed}.npz"));
+    if !path.exists() {
+        let tmp = dir.join(format!(
+            ".{}-{}.npz",
+            std::process::id(),
+            mcp_bus::unix_ms()
+        ));
+        let out = Command::new(&cfg.mcp_bin)
+            .args([
+                "gen-prefs",
+                "--data",
+                data,
+                "-n",
+                n,
+                "--flip",
+                flip,
+                "--seed",
+                &seed.to_string(),
+                "--out",
+            ])
+            .arg(&tmp)
+            .env_remove("RUST_BACKTRACE")
+            .output()
+            .map_err(|e| format!("starting gen-prefs: {e}"))?;
+        if !out.status.success() {
+            return Err(format!(
+                "gen-prefs failed: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            ));
+        }
+        std::fs::rename(&tmp, &path).map_err(|e| e.to_string())?;
+        let _ = std::fs::remove_file(tmp.with_extension("npz.json"));
+    }
+    Ok(path)
+}
+
+/// Runs one trial; `None` when it was abandoned (lease lost, or stopping).
+fn run_trial(
+    cfg: &WorkerConfig,
+    session: &zenoh::Session,
+    me: &Id,
+    lease: &Lease,
+    stop: &AtomicBool,
+) -> Option<TrialOutcome> {
+    let failed = |reason: String| Some(TrialOutcome::Failed { reason });
+    let t = &lease.trial;
+    let (task, data, n, flip, every) = match (|| {
+        Ok::<_, String>((
+            param_str(lease, "task")?,
+            param_str(lease, "data")?,
+            param_str(lease, "preferences")?,
+            param_str(lease, "flip")?,
+            param_str(lease, "snapshot_every")?,
+        ))
+    })() {
+        Ok(x) => x,
+        Err(e) => return failed(e),
+    };
+    let prefs = match prefs_file(cfg, &data, &n, &flip, t.seed) {
+        Ok(p) => p,
+        Err(e) => return failed(e),
+    };
+    let run_name: String = format!("{}-{}", t.sweep_id, t.trial_id)
+        .chars()
+        .take(128)
+        .collect();
+    let Ok(run) = Id::new(run_name) else {
+        return failed("bad run id".into());
+    };
+    let run_dir = cfg.dir.join("trials").join(t.trial_id.as_str());
+    let _ = std::fs::create_dir_all(&run_dir);
+    // Watch the run's metrics and evaluations before it starts.
+    let view = Arc::new(Mutex::new(RunView::default()));
+    let subs = {
+        let (v1, v2) = (view.clone(), view.clone());
+        let m = mcp_bus::subscribe(session, &keys::metrics(&run), move |k, b| {
+            if let Ok(m) = mcp_bus::samples::metrics(k, &b) {
+                v1.lock().unwrap_or_else(|p| p.into_inner()).set_metrics(m);
+            }
+        });
+        let e = mcp_bus::subscribe(session, &keys::eval_result(&run, None), move |k, b| {
+            if let Ok(r) = mcp_bus::samples::eval_result(k, &b) {
+                v2.lock().unwrap_or_else(|p| p.into_inner()).add_eval(r);
+            }
+        });
+        match (m, e) {
+            (Ok(m), Ok(e)) => (m, e),
+            _ => return failed("subscribing to the run".into()),
+        }
+    };
+    let mut cmd = Command::new(&cfg.mcp_bin);
+    cmd.args([
+        "train",
+        "--data",
+        &data,
+        "--task",
+        &task,
+        "--router",
+        &cfg.router,
+        "--linger",
+        "3600",
+    ])
+    .arg("--prefs")
+    .arg(&prefs)
+    .arg("--run-dir")
+    .arg(&run_dir)
+    .args([
+        "--run-id",
+        run.as_str(),
+        "--snapshot-every",
+        &every,
+        "--checkpoint-every",
+        &every,
+    ]);
+    if run_dir.join("checkpoint.bin").exists() {
+        cmd.arg("--resume"); // an earlier attempt of this trial ran here: continue it
+    } else {
+        cmd.args(["--seed", &t.seed.to_string()]);
+        for (k, v) in &t.params {
+            if k.contains('.') {
+                cmd.args(["--set", &format!("{k}={}", value_text(v))]);
+            }
+        }
+    }
+    let log_path = run_dir.join("learner.log");
+    let Ok(log) = std::fs::File::create(&log_path) else {
+        return failed("creating learner.log".into());
+    };
+    let Ok(log2) = log.try_clone() else {
+        return failed("creating learner.log".into());
+    };
+    let child = cmd
+        .env("RAYON_NUM_THREADS", cfg.threads_per_trial.to_string())
+        .env_remove("RUST_BACKTRACE")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::from(log))
+        .stderr(Stdio::from(log2))
+        .spawn();
+    let mut learner = match child {
+        Ok(c) => Learner(c),
+        Err(e) => return failed(format!("starting the learner: {e}")),
+    };
+    // Renew the lease on a timer; losing it abandons the trial.
+    let lost = Arc::new(AtomicBool::new(false));
+    let (done_tx, done_rx) = mpsc::channel::<()>();
+    let renewer = {
+        let (lost, lease_id, sweep, me) = (
+            lost.clone(),
+            lease.lease_id.clone(),
+            cfg.sweep.clone(),
+            me.clone(),
+        );
+        let every = Duration::from_millis(
+            ((lease.expires_unix_ms.saturating_sub(mcp_bus::unix_ms())) / 3).clamp(200, 60_000),
+        );
+        let session = session.clone();
+        std::thread::spawn(move || {
+            while done_rx.recv_timeout(every).is_err() {
+                let req = LeaseRequest {
+                    sweep_id: sweep.clone(),
+                    worker_id: me.clone(),
+                    renew: Some(lease_id.clone()),
+                };
+                let Ok(b) = codec::encode(&req) else { return };
+                match ask::<LeaseReply>(&session, &keys::lease_request(&sweep), b) {
+                    Some(Ok(LeaseReply::Renewed { .. })) | None => {} // None: coordinator down, keep going
+                    Some(Ok(LeaseReply::Rejected { reason })) => {
+                        tracing::warn!("lease {lease_id} lost: {reason}");
+                        lost.store(true, Ordering::SeqCst);
+                        return;
+                    }
+                    Some(_) => {}
+                }
+            }
+        })
+    };
+    let mut trained_at: Option<Instant> = None;
+    let mut last_query = Instant::now() - Duration::from_secs(60);
+    let outcome = loop {
+        std::thread::sleep(Duration::from_millis(200));
+        if stop.load(Ordering::SeqCst) || lost.load(Ordering::SeqCst) {
+            break None;
+        }
+        if let Ok(Some(st)) = learner.0.try_wait() {
+            let v = view.lock().unwrap_or_else(|p| p.into_inner()).clone();
+            if !v.is_done_training() || !st.success() {
+                let log = std::fs::read_to_string(&log_path).unwrap_or_default();
+                let tail: Vec<&str> = log.lines().rev().take(5).collect();
+                break failed(format!(
+                    "learner exited ({st}) before finishing: {}",
+                    tail.into_iter().rev().collect::<Vec<_>>().join(" | ")
+                ));
+            }
+        }
+        let v = view.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        if v.is_complete() {
+            break Some(TrialOutcome::Done {
+                score: v.score(5).unwrap_or(0.0),
+                curve: v.curve(),
+            });
+        }
+        if v.is_done_training() {
+            // Results published before this worker subscribed (an earlier attempt's learner
+            // had them evaluated) are asked for: evaluators and the recorder answer.
+            if last_query.elapsed() >= Duration::from_secs(3) {
+                last_query = Instant::now();
+                let key = keys::eval_result(&run, None);
+                for (k, b) in
+                    mcp_bus::query_others(session, &key, Duration::from_secs(2)).unwrap_or_default()
+                {
+                    if let Ok(r) = mcp_bus::samples::eval_result(&k, &b) {
+                        view.lock().unwrap_or_else(|p| p.into_inner()).add_eval(r);
+                    }
+                }
+            }
+            let at = *trained_at.get_or_insert_with(Instant::now);
+            if at.elapsed() >= cfg.eval_timeout {
+                break failed(format!(
+                    "training finished but evaluations of steps {:?} did not arrive within {:?}; are evaluator nodes running?",
+                    v.missing_evals().unwrap_or_default(),
+                    cfg.eval_timeout
+                ));
+            }
+        }
+    };
+    let _ = done_tx.send(());
+    let _ = renewer.join();
+    drop(learner);
+    drop(subs);
+    outcome
+}

@@ -1,0 +1,226 @@
+//! A sweep over a real router: coordinator, two workers and an evaluator as processes, on a
+//! tiny grid (2 λ1 × 2 datasets × 2 seeds, one dataset missing so its trials fail). One
+//! worker is SIGKILLed mid-trial, the coordinator is SIGKILLed mid-sweep and resumed; every
+//! trial ends exactly once, nothing finished runs again, and failures are retried a bounded
+//! number of times.
+#![allow(clippy::unwrap_used)]
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Duration;
+
+use mcp_integration::{Proc, mcp, router, small_dataset, wait_until};
+use mcp_sweep::state::{Event, Journal, Status};
+
+fn log_has(path: &Path, needle: &str) -> bool {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .contains(needle)
+}
+
+fn journal_events(path: &Path) -> Vec<Event> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+#[test]
+fn sweep_survives_worker_and_coordinator_kills() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (data, _prefs) = small_dataset(dir);
+    let (_router, endpoint) = router(dir);
+    let spec = dir.join("tiny.toml");
+    std::fs::write(
+        &spec,
+        format!(
+            r#"
+id = "tiny"
+seeds = [0, 1]
+[fixed]
+task = "drawer-open"
+preferences = 120
+snapshot_every = 20
+"mcp.steps" = 40
+"reward.epochs" = 3
+"dynamics.max_epochs" = 1
+"mcp.model_update_period" = 5
+"mcp.batch" = 64
+"mcp.e1_batch" = 32
+[grid]
+"mcp.lambda1" = [0.3, 3.0]
+[[coupled.data]]
+data = "{data}"
+[[coupled.data]]
+data = "{missing}"
+"#,
+            missing = dir.join("missing.npz").display()
+        ),
+    )
+    .unwrap();
+    // Invalid sweep files are refused with the problem named.
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "id = \"x\"\nseeds = [0]\n[grid]\nlambda = [1.0]\n").unwrap();
+    let o = mcp()
+        .args(["sweep", "plan", &bad.display().to_string()])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown field `lambda`"));
+
+    let sdir = dir.join("sweep");
+    let sd = sdir.display().to_string();
+    let coord_args = |cmd: &str| -> Vec<String> {
+        let mut v: Vec<String> = vec!["sweep".into(), cmd.into()];
+        if cmd == "start" {
+            v.push(spec.display().to_string());
+        }
+        v.extend(
+            [
+                "--dir",
+                &sd,
+                "--router",
+                &endpoint,
+                "--lease-ms",
+                "4000",
+                "--max-attempts",
+                "2",
+                "--exit-when-finished",
+            ]
+            .map(String::from),
+        );
+        v
+    };
+    let c1_log = dir.join("coord1.log");
+    let a: Vec<String> = coord_args("start");
+    let mut coord = Proc::spawn(&a.iter().map(String::as_str).collect::<Vec<_>>(), &c1_log);
+    let _ev = Proc::spawn(
+        &[
+            "evaluator",
+            "--router",
+            &endpoint,
+            "--episodes",
+            "2",
+            "--envs-per-worker",
+            "2",
+        ],
+        &dir.join("ev.log"),
+    );
+    let worker = |id: &str| {
+        Proc::spawn(
+            &[
+                "worker",
+                "--router",
+                &endpoint,
+                "--sweep",
+                "tiny",
+                "--id",
+                id,
+                "--dir",
+                &sd,
+                "--threads",
+                "1",
+                "--eval-timeout-s",
+                "120",
+            ],
+            &dir.join(format!("{id}.log")),
+        )
+    };
+    let mut w1 = worker("w1");
+    let _w2 = worker("w2");
+
+    // Kill w1 while it runs a trial whose learner has started.
+    wait_until(Duration::from_secs(120), || {
+        log_has(&c1_log, "leased to w1")
+    });
+    wait_until(Duration::from_secs(60), || {
+        std::fs::read_dir(sdir.join("trials"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .any(|e| log_has(&e.path().join("learner.log"), "learner starting"))
+    });
+    w1.kill();
+    wait_until(Duration::from_secs(30), || {
+        log_has(&c1_log, "worker w1 gone")
+    });
+
+    // Kill the coordinator once at least one trial is done, then resume it.
+    wait_until(Duration::from_secs(300), || log_has(&c1_log, "done by"));
+    coord.kill();
+    let before: Vec<Event> = journal_events(&sdir.join("journal.jsonl"));
+    let done_before: Vec<String> = before
+        .iter()
+        .filter_map(|e| match e {
+            Event::Done { trial, .. } => Some(trial.to_string()),
+            _ => None,
+        })
+        .collect();
+    assert!(!done_before.is_empty());
+    std::thread::sleep(Duration::from_secs(2));
+    let c2_log = dir.join("coord2.log");
+    let a: Vec<String> = coord_args("resume");
+    let mut coord2 = Proc::spawn(&a.iter().map(String::as_str).collect::<Vec<_>>(), &c2_log);
+    coord2.wait_success(Duration::from_secs(600), &c2_log);
+
+    // The journal replays to a finished sweep: 4 good trials done, 4 failed after 2 attempts.
+    let (_, state) = Journal::open(&sdir.join("journal.jsonl")).unwrap();
+    assert_eq!(state.trials.len(), 8);
+    let events = journal_events(&sdir.join("journal.jsonl"));
+    let mut done_count: BTreeMap<String, usize> = BTreeMap::new();
+    for e in &events {
+        if let Event::Done { trial, .. } = e {
+            *done_count.entry(trial.to_string()).or_default() += 1;
+        }
+    }
+    for (id, t) in &state.trials {
+        let good = !t.spec.params["data"]
+            .clone()
+            .eq(&mcp_proto::msg::ParamValue::Str(
+                dir.join("missing.npz").display().to_string(),
+            ));
+        if good {
+            assert!(
+                matches!(t.status, Status::Done { .. }),
+                "{id}: {:?}",
+                t.status
+            );
+            assert_eq!(
+                done_count.get(id.as_str()),
+                Some(&1),
+                "{id} finished more than once"
+            );
+        } else {
+            let Status::Failed { reason } = &t.status else {
+                panic!("{id}: {:?}", t.status)
+            };
+            assert_eq!(t.attempts, 2, "bounded retries");
+            assert!(reason.contains("gen-prefs failed"), "{reason}");
+        }
+    }
+    // Nothing that was done before the coordinator died was leased again.
+    for trial in &done_before {
+        let leases_after_done = events
+            .iter()
+            .skip_while(|e| !matches!(e, Event::Done { trial: t, .. } if t.as_str() == trial))
+            .filter(|e| matches!(e, Event::Leased { trial: t, .. } if t.as_str() == trial))
+            .count();
+        assert_eq!(leases_after_done, 0, "{trial} ran again after it was done");
+    }
+    // w1's trial went back to pending when it died, and was finished by w2.
+    assert!(
+        events.iter().any(
+            |e| matches!(e, Event::Returned { reason, .. } if reason.contains("w1 disappeared"))
+        )
+    );
+    // Results were written.
+    let md = std::fs::read_to_string(sdir.join("results.md")).unwrap();
+    assert!(
+        md.contains("| data \\ mcp.lambda1 |") || md.contains("mcp.lambda1"),
+        "{md}"
+    );
+    let csv = std::fs::read_to_string(sdir.join("results.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 9);
+}
