@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use mcp_proto::codec;
 use mcp_proto::keys::{self, Id, NodeRole};
-use mcp_proto::msg::{EvalResult, Heartbeat, TrainingMetrics};
+use mcp_proto::msg::{EvalResult, Heartbeat, SweepProgress, TrainingMetrics};
 use zenoh::Wait;
 
 use crate::view::{RunView, Views};
@@ -34,6 +34,7 @@ enum Event {
     Metrics(TrainingMetrics, Vec<u8>),
     Eval(EvalResult, Vec<u8>),
     Beat(Heartbeat),
+    Sweep(SweepProgress, Vec<u8>),
 }
 
 /// What watching ended with.
@@ -67,12 +68,36 @@ fn shown_values(m: &TrainingMetrics) -> Vec<(String, f64)> {
     out
 }
 
+/// One line of a sweep's progress.
+pub fn sweep_line(p: &SweepProgress) -> String {
+    format!(
+        "sweep {}: {}/{} done, {} running, {} pending, {} failed; best {}; ETA {}",
+        p.sweep_id,
+        p.done,
+        p.total,
+        p.leased,
+        p.pending,
+        p.failed,
+        match (&p.best_trial, p.best_score) {
+            (Some(t), Some(s)) => format!("{} ({t})", pct(s)),
+            _ => "-".into(),
+        },
+        p.eta_s
+            .map_or("-".into(), |s| format!("{:.0} min", s / 60.0))
+    )
+}
+
 /// The table's lines for the current state.
-pub fn table(views: &Views, beats: &BTreeMap<Id, Heartbeat>) -> Vec<String> {
-    let mut lines = vec![format!(
+pub fn table(
+    views: &Views,
+    beats: &BTreeMap<Id, Heartbeat>,
+    sweeps: &BTreeMap<Id, SweepProgress>,
+) -> Vec<String> {
+    let mut lines: Vec<String> = sweeps.values().map(sweep_line).collect();
+    lines.push(format!(
         "{:<28} {:<12} {:>15} {:>8} {:>6} {:>8} {:>8}  {}",
         "run", "phase", "step", "steps/s", "evals", "latest", "best", "losses"
-    )];
+    ));
     for (id, v) in &views.runs {
         let (phase, step, sps, vals) = match &v.metrics {
             Some(m) => (
@@ -160,14 +185,23 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
     let metrics_key = format!("{root}/run/{part}/metrics");
     let eval_key = format!("{root}/run/{part}/eval/*");
     let beat_key = format!("{root}/node/*/heartbeat");
+    let sweep_key = format!("{root}/sweep/*/progress");
     let (tx, rx) = mpsc::channel::<Event>();
     let mut subs = Vec::new();
-    for (key, kind) in [(&metrics_key, 0u8), (&eval_key, 1), (&beat_key, 2)] {
+    for (key, kind) in [
+        (&metrics_key, 0u8),
+        (&eval_key, 1),
+        (&beat_key, 2),
+        (&sweep_key, 3),
+    ] {
         let tx = tx.clone();
         subs.push(mcp_bus::subscribe(&session, key, move |k, bytes| {
             let ev = match kind {
                 0 => decode_metrics(k, &bytes).map(|m| Event::Metrics(m, bytes)),
                 1 => decode_eval(k, &bytes).map(|r| Event::Eval(r, bytes)),
+                3 => codec::decode_json::<SweepProgress>(&bytes)
+                    .map(|p| Event::Sweep(p, bytes))
+                    .map_err(|e| e.to_string()),
                 _ => codec::decode_json::<Heartbeat>(&bytes)
                     .map(Event::Beat)
                     .map_err(|e| e.to_string()),
@@ -197,6 +231,7 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
     let t0 = Instant::now();
     let mut views = Views::default();
     let mut beats: BTreeMap<Id, Heartbeat> = BTreeMap::new();
+    let mut sweeps: BTreeMap<Id, SweepProgress> = BTreeMap::new();
     let mut drawn = 0usize;
     let mut last_draw = Instant::now() - Duration::from_secs(60);
     let mut last_progress = Instant::now();
@@ -220,7 +255,9 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
         if let Some(ev) = ev {
             if cfg.json {
                 let bytes = match &ev {
-                    Event::Metrics(_, b) | Event::Eval(_, b) => Some(b.clone()),
+                    Event::Metrics(_, b) | Event::Eval(_, b) | Event::Sweep(_, b) => {
+                        Some(b.clone())
+                    }
                     Event::Beat(_) => None,
                 };
                 if let Some(b) = bytes {
@@ -237,11 +274,20 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
                 Event::Beat(b) => {
                     beats.insert(b.node_id.clone(), b);
                 }
+                Event::Sweep(p, _) => {
+                    let changed = sweeps
+                        .get(&p.sweep_id)
+                        .is_none_or(|old| (old.done, old.failed) != (p.done, p.failed));
+                    if changed && !tty && !cfg.json {
+                        w(out, &sweep_line(&p))?;
+                    }
+                    sweeps.insert(p.sweep_id.clone(), p);
+                }
             }
         }
         if tty && last_draw.elapsed() >= Duration::from_millis(500) {
             last_draw = Instant::now();
-            drawn = redraw(out, drawn, &table(&views, &beats))?;
+            drawn = redraw(out, drawn, &table(&views, &beats, &sweeps))?;
         } else if !tty && !cfg.json && last_progress.elapsed() >= Duration::from_secs(30) {
             last_progress = Instant::now();
             for v in views.runs.values() {
@@ -258,7 +304,7 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
         }
     };
     if tty {
-        redraw(out, drawn, &table(&views, &beats))?;
+        redraw(out, drawn, &table(&views, &beats, &sweeps))?;
     }
     drop(subs);
     let _ = session.close().wait();
