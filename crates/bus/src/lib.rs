@@ -43,10 +43,25 @@ fn set(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<()> {
         })
 }
 
+/// The environment variable naming a zenoh JSON5 config file that every node starts from
+/// (TLS certificates, user/password authentication, …); the settings below are applied on
+/// top of it.
+pub const CONFIG_ENV: &str = "MCP_ZENOH_CONFIG";
+
+fn base_config() -> Result<zenoh::Config> {
+    match std::env::var_os(CONFIG_ENV) {
+        None => Ok(zenoh::Config::default()),
+        Some(path) => zenoh::Config::from_file(&path).map_err(|e| BusError::Config {
+            key: format!("{CONFIG_ENV}={}", path.to_string_lossy()),
+            problem: e.to_string(),
+        }),
+    }
+}
+
 /// Client config: connect to `endpoint` only, no scouting, retry the first connection for
 /// `connect_timeout_ms` before giving up.
 pub fn client_config(endpoint: &str) -> Result<zenoh::Config> {
-    let mut c = zenoh::Config::default();
+    let mut c = base_config()?;
     set(&mut c, "mode", "\"client\"")?;
     set(
         &mut c,
@@ -61,7 +76,7 @@ pub fn client_config(endpoint: &str) -> Result<zenoh::Config> {
 
 /// Router config listening on `listen` (e.g. `tcp/127.0.0.1:7447`).
 pub fn router_config(listen: &str) -> Result<zenoh::Config> {
-    let mut c = zenoh::Config::default();
+    let mut c = base_config()?;
     set(&mut c, "mode", "\"router\"")?;
     set(
         &mut c,
