@@ -457,3 +457,52 @@ pub mod samples {
         }
     }
 }
+
+/// Declare a queryable on `key` whose queries go to `f` (typically into a node's channel, to
+/// be answered by its loop). Keep the returned queryable: dropping it undeclares it.
+pub fn declare_queryable(
+    session: &zenoh::Session,
+    key: &str,
+    f: impl Fn(zenoh::query::Query) + Send + Sync + 'static,
+) -> Result<zenoh::query::Queryable<()>> {
+    session
+        .declare_queryable(key)
+        .callback(f)
+        .wait()
+        .map_err(|e| BusError::Op {
+            op: "declare_queryable",
+            key: key.to_owned(),
+            problem: e.to_string(),
+        })
+}
+
+/// Follow the liveliness tokens of `role`: `f(node, true)` for every node alive now and each
+/// one that appears, `f(node, false)` when one disappears. Keep the returned subscriber.
+pub fn watch_alive(
+    session: &zenoh::Session,
+    role: keys::NodeRole,
+    f: impl Fn(Id, bool) + Send + Sync + 'static,
+) -> Result<zenoh::pubsub::Subscriber<()>> {
+    let key = keys::all_alive(role);
+    session
+        .liveliness()
+        .declare_subscriber(&key)
+        .history(true)
+        .callback(move |s| {
+            if let Some(id) = s
+                .key_expr()
+                .as_str()
+                .rsplit('/')
+                .next()
+                .and_then(|n| Id::new(n).ok())
+            {
+                f(id, s.kind() == zenoh::sample::SampleKind::Put);
+            }
+        })
+        .wait()
+        .map_err(|e| BusError::Op {
+            op: "liveliness subscribe",
+            key,
+            problem: e.to_string(),
+        })
+}

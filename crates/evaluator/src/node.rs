@@ -20,7 +20,6 @@ use mcp_proto::msg::{EvalClaim, EvalResult, Heartbeat, PolicySnapshot};
 use mcp_sim_bridge::{BridgeConfig, EnvPool};
 use zenoh::Wait;
 use zenoh::query::Query;
-use zenoh::sample::SampleKind;
 
 use crate::ledger::{Key, Ledger, Settle};
 use crate::rollout::{EvalOutcome, EvalSpec, evaluate_resilient};
@@ -97,7 +96,6 @@ pub fn run(
     let snap_key = format!("{root}/run/{run_part}/snapshot/*");
     let claim_key = format!("{root}/run/{run_part}/eval-claim/*");
     let result_key = format!("{root}/run/{run_part}/eval/*");
-    let alive_key = keys::all_alive(NodeRole::Evaluator);
 
     // Subscriptions first, so nothing published during the catch-up below is missed.
     let subs = vec![
@@ -139,44 +137,24 @@ pub fn run(
     ];
     let _alive_sub = {
         let tx = tx.clone();
-        session
-            .liveliness()
-            .declare_subscriber(&alive_key)
-            .history(true)
-            .callback(move |s| {
-                let Some(id) = s
-                    .key_expr()
-                    .as_str()
-                    .rsplit('/')
-                    .next()
-                    .and_then(|n| Id::new(n).ok())
-                else {
-                    return;
-                };
-                let _ = tx.send(match s.kind() {
-                    SampleKind::Put => Event::Alive(id),
-                    SampleKind::Delete => Event::Gone(id),
-                });
-            })
-            .wait()
-            .map_err(|e| op_err("liveliness subscribe", &alive_key, e))?
+        mcp_bus::watch_alive(&session, NodeRole::Evaluator, move |id, alive| {
+            let _ = tx.send(if alive {
+                Event::Alive(id)
+            } else {
+                Event::Gone(id)
+            });
+        })?
     };
     let mut queryables = Vec::new();
     for (key, is_claim) in [(&claim_key, true), (&result_key, false)] {
         let tx = tx.clone();
-        queryables.push(
-            session
-                .declare_queryable(key)
-                .callback(move |q| {
-                    let _ = tx.send(if is_claim {
-                        Event::ClaimQuery(q)
-                    } else {
-                        Event::ResultQuery(q)
-                    });
-                })
-                .wait()
-                .map_err(|e| op_err("declare_queryable", key, e))?,
-        );
+        queryables.push(mcp_bus::declare_queryable(&session, key, move |q| {
+            let _ = tx.send(if is_claim {
+                Event::ClaimQuery(q)
+            } else {
+                Event::ResultQuery(q)
+            });
+        })?);
     }
     let token = mcp_bus::declare_alive(&session, NodeRole::Evaluator, &me)?;
 

@@ -234,13 +234,9 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
     ];
     let _queryable = {
         let tx = tx.clone();
-        session
-            .declare_queryable(&eval_key)
-            .callback(move |q| {
-                let _ = tx.send(Event::Query(q));
-            })
-            .wait()
-            .map_err(|e| op("declare_queryable", &eval_key, e))?
+        mcp_bus::declare_queryable(&session, &eval_key, move |q| {
+            let _ = tx.send(Event::Query(q));
+        })?
     };
     let _token = mcp_bus::declare_alive(&session, NodeRole::Recorder, &me)?;
     // Results published while the recorder was down, still held by the evaluators.

@@ -16,7 +16,6 @@ use mcp_proto::keys::{self, Id, NodeRole};
 use mcp_proto::msg::{LeaseReply, LeaseRequest, ResultAck, TrialResult};
 use zenoh::Wait;
 use zenoh::query::Query;
-use zenoh::sample::SampleKind;
 
 use crate::report::{per_config, pivot_markdown, results_json, trials_csv};
 use crate::spec::SweepSpec;
@@ -108,43 +107,23 @@ fn serve(
     let mut queryables = Vec::new();
     for (key, is_lease) in [(&lease_key, true), (&result_key, false)] {
         let tx = tx.clone();
-        queryables.push(
-            session
-                .declare_queryable(key)
-                .callback(move |q| {
-                    let _ = tx.send(if is_lease {
-                        Ev::Lease(q)
-                    } else {
-                        Ev::Result(q)
-                    });
-                })
-                .wait()
-                .map_err(|e| bus_err("declare_queryable", key, e))?,
-        );
+        queryables.push(mcp_bus::declare_queryable(&session, key, move |q| {
+            let _ = tx.send(if is_lease {
+                Ev::Lease(q)
+            } else {
+                Ev::Result(q)
+            });
+        })?);
     }
-    let alive_key = keys::all_alive(NodeRole::Worker);
     let _alive = {
         let tx = tx.clone();
-        session
-            .liveliness()
-            .declare_subscriber(&alive_key)
-            .history(true)
-            .callback(move |s| {
-                if let Some(id) = s
-                    .key_expr()
-                    .as_str()
-                    .rsplit('/')
-                    .next()
-                    .and_then(|n| Id::new(n).ok())
-                {
-                    let _ = tx.send(match s.kind() {
-                        SampleKind::Put => Ev::WorkerAlive(id),
-                        SampleKind::Delete => Ev::WorkerGone(id),
-                    });
-                }
-            })
-            .wait()
-            .map_err(|e| bus_err("liveliness subscribe", &alive_key, e))?
+        mcp_bus::watch_alive(&session, NodeRole::Worker, move |id, alive| {
+            let _ = tx.send(if alive {
+                Ev::WorkerAlive(id)
+            } else {
+                Ev::WorkerGone(id)
+            });
+        })?
     };
     let me = mcp_bus::default_node_id("coordinator");
     let _token = mcp_bus::declare_alive(&session, NodeRole::Coordinator, &me)?;
