@@ -144,6 +144,21 @@ impl SweepState {
             Some(Status::Leased { lease_id, .. }) if lease_id == lease)
     }
 
+    /// The trial `lease` holds, for an event that needs the lease (`what` names it in errors).
+    fn held(
+        &mut self,
+        trial: &Id,
+        lease: &Id,
+        what: &str,
+    ) -> std::result::Result<&mut TrialState, String> {
+        if !self.leased_under(trial, lease) {
+            return Err(format!("{what} of {lease}, which does not hold {trial}"));
+        }
+        self.trials
+            .get_mut(trial)
+            .ok_or_else(|| format!("unknown trial {trial}"))
+    }
+
     /// Applies an event; an event that does not fit the state (a journal edited by hand, a
     /// bug) is an error rather than a silent change.
     pub fn apply(&mut self, ev: &Event) -> std::result::Result<(), String> {
@@ -176,18 +191,10 @@ impl SweepState {
                 lease_id,
                 expires_unix_ms,
             } => {
-                if !self.leased_under(trial, lease_id) {
-                    return Err(format!(
-                        "renewal of {lease_id}, which does not hold {trial}"
-                    ));
-                }
-                if let Some(TrialState {
-                    status:
-                        Status::Leased {
-                            expires_unix_ms: e, ..
-                        },
-                    ..
-                }) = self.trials.get_mut(trial)
+                let t = self.held(trial, lease_id, "renewal")?;
+                if let Status::Leased {
+                    expires_unix_ms: e, ..
+                } = &mut t.status
                 {
                     *e = *expires_unix_ms;
                 }
@@ -198,13 +205,7 @@ impl SweepState {
                 lease_id,
                 reason,
             } => {
-                if !self.leased_under(trial, lease_id) {
-                    return Err(format!("return of {lease_id}, which does not hold {trial}"));
-                }
-                let t = self
-                    .trials
-                    .get_mut(trial)
-                    .ok_or_else(|| format!("unknown trial {trial}"))?;
+                let t = self.held(trial, lease_id, "return")?;
                 t.history.push(reason.clone());
                 t.status = Status::Pending;
                 Ok(())
@@ -216,13 +217,7 @@ impl SweepState {
                 score,
                 curve,
             } => {
-                if !self.leased_under(trial, lease_id) {
-                    return Err(format!("result of {lease_id}, which does not hold {trial}"));
-                }
-                let t = self
-                    .trials
-                    .get_mut(trial)
-                    .ok_or_else(|| format!("unknown trial {trial}"))?;
+                let t = self.held(trial, lease_id, "result")?;
                 t.status = Status::Done {
                     worker: worker.clone(),
                     score: *score,
@@ -235,15 +230,7 @@ impl SweepState {
                 lease_id,
                 reason,
             } => {
-                if !self.leased_under(trial, lease_id) {
-                    return Err(format!(
-                        "failure of {lease_id}, which does not hold {trial}"
-                    ));
-                }
-                let t = self
-                    .trials
-                    .get_mut(trial)
-                    .ok_or_else(|| format!("unknown trial {trial}"))?;
+                let t = self.held(trial, lease_id, "failure")?;
                 t.history.push(reason.clone());
                 t.status = Status::Failed {
                     reason: format!("{} attempts: {}", t.attempts, t.history.join("; ")),
