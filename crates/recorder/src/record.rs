@@ -239,12 +239,20 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
         })?
     };
     let _token = mcp_bus::declare_alive(&session, NodeRole::Recorder, &me)?;
-    // Results published while the recorder was down, still held by the evaluators.
-    for (key, bytes) in mcp_bus::query_others(&session, &eval_key, Duration::from_secs(2))? {
-        if let Ok(ev) = eval_event(&key, bytes) {
-            let _ = tx.send(ev);
-        }
-    }
+    // Results published while the recorder was down, still held by the evaluators: asked
+    // for on a thread, so the loop below answers queries (from the runs loaded first) at once.
+    let catch_up = {
+        let (session, key, tx) = (session.clone(), eval_key.clone(), tx.clone());
+        std::thread::spawn(move || {
+            for (k, bytes) in
+                mcp_bus::query_others(&session, &key, Duration::from_secs(2)).unwrap_or_default()
+            {
+                if let Ok(ev) = eval_event(&k, bytes) {
+                    let _ = tx.send(ev);
+                }
+            }
+        })
+    };
     drop(tx);
     tracing::info!(dir = %cfg.dir.display(), runs = %part, "recorder ready");
 
@@ -363,6 +371,7 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
             break;
         }
     }
+    let _ = catch_up.join();
     // Final plots for anything that changed since the last redraw.
     for (run, f) in &mut files {
         if f.dirty_since.is_some()

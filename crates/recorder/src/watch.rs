@@ -220,12 +220,17 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
         &mcp_bus::default_node_id("watch"),
     )?;
     // History: results already published (answered by the recorder and the evaluators).
-    for (key, bytes) in mcp_bus::query_others(&session, &eval_key, Duration::from_secs(2))? {
-        if let Ok(r) = decode_eval(&key, &bytes) {
-            let _ = tx.send(Event::Eval(r, bytes));
+    let ask_history = |tx: &mpsc::Sender<Event>| {
+        for (key, bytes) in
+            mcp_bus::query_others(&session, &eval_key, Duration::from_secs(2)).unwrap_or_default()
+        {
+            if let Ok(r) = decode_eval(&key, &bytes) {
+                let _ = tx.send(Event::Eval(r, bytes));
+            }
         }
-    }
-    drop(tx);
+    };
+    ask_history(&tx);
+    let mut last_history = Instant::now();
 
     let tty = !cfg.json && std::io::stdout().is_terminal();
     let t0 = Instant::now();
@@ -247,10 +252,21 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
         if stop.load(Ordering::SeqCst) || cfg.timeout.is_some_and(|t| t0.elapsed() >= t) {
             break done;
         }
+        // A run that finished training but lacks results may have had them published before
+        // this watcher subscribed (a resumed run, a recorder that was busy): ask again.
+        if last_history.elapsed() >= Duration::from_secs(5)
+            && views
+                .runs
+                .values()
+                .any(|v| v.is_done_training() && !v.is_complete())
+        {
+            last_history = Instant::now();
+            ask_history(&tx);
+        }
         let ev = match rx.recv_timeout(Duration::from_millis(200)) {
             Ok(ev) => Some(ev),
             Err(RecvTimeoutError::Timeout) => None,
-            Err(RecvTimeoutError::Disconnected) => break done,
+            Err(RecvTimeoutError::Disconnected) => break done, // (tx is held: not reached)
         };
         if let Some(ev) = ev {
             if cfg.json {
