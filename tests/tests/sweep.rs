@@ -146,6 +146,19 @@ data = "{missing}"
     wait_until(Duration::from_secs(30), || {
         log_has(&c1_log, "worker w1 gone")
     });
+    // Its learner noticed (stdin EOF) and exited instead of training on as an orphan.
+    wait_until(Duration::from_secs(30), || {
+        std::fs::read_dir(sdir.join("trials"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .any(|e| {
+                log_has(
+                    &e.path().join("learner.log"),
+                    "stdin closed (its worker is gone)",
+                )
+            })
+    });
 
     // Kill the coordinator once at least one trial is done, then resume it.
     wait_until(Duration::from_secs(300), || log_has(&c1_log, "done by"));

@@ -300,6 +300,7 @@ fn run_trial(
     let mut cmd = Command::new(&cfg.mcp_bin);
     cmd.args([
         "train",
+        "--exit-with-stdin",
         "--data",
         &data,
         "--task",
@@ -332,7 +333,12 @@ fn run_trial(
         }
     }
     let log_path = run_dir.join("learner.log");
-    let Ok(log) = std::fs::File::create(&log_path) else {
+    // Appended to, so an earlier attempt's log stays readable.
+    let Ok(log) = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+    else {
         return failed("creating learner.log".into());
     };
     let Ok(log2) = log.try_clone() else {
