@@ -32,6 +32,17 @@ pub enum BusError {
     Codec(#[from] mcp_proto::ProtoError),
 }
 
+impl BusError {
+    /// A failed zenoh operation `op` on `key`.
+    pub fn op(op: &'static str, key: impl Into<String>, e: impl std::fmt::Display) -> Self {
+        BusError::Op {
+            op,
+            key: key.into(),
+            problem: e.to_string(),
+        }
+    }
+}
+
 pub type Result<T, E = BusError> = std::result::Result<T, E>;
 
 fn set(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<()> {
@@ -158,11 +169,7 @@ impl Bus {
             .session
             .declare_queryable(&key)
             .wait()
-            .map_err(|e| BusError::Op {
-                op: "declare_queryable",
-                key: key.clone(),
-                problem: e.to_string(),
-            })?;
+            .map_err(|e| BusError::op("declare_queryable", key.clone(), e))?;
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
         let run = run.clone();
@@ -195,7 +202,7 @@ impl Bus {
                     }
                 }
             })
-            .map_err(|e| BusError::Op { op: "spawn store", key: key.clone(), problem: e.to_string() })?;
+            .map_err(|e| BusError::op("spawn store", key.clone(), e))?;
         self.stores.push((stop, handle));
         Ok(())
     }
@@ -206,11 +213,10 @@ impl Bus {
             stop.store(true, Ordering::Relaxed);
             let _ = h.join();
         }
-        self.session.close().wait().map_err(|e| BusError::Op {
-            op: "close",
-            key: String::new(),
-            problem: e.to_string(),
-        })
+        self.session
+            .close()
+            .wait()
+            .map_err(|e| BusError::op("close", String::new(), e))
     }
 }
 
@@ -256,11 +262,7 @@ pub fn fetch_snapshots_matching(
         .get(&key)
         .timeout(timeout)
         .wait()
-        .map_err(|e| BusError::Op {
-            op: "get",
-            key: key.clone(),
-            problem: e.to_string(),
-        })?;
+        .map_err(|e| BusError::op("get", key.clone(), e))?;
     let mut out = Vec::new();
     while let Ok(reply) = replies.recv() {
         match reply.result() {
@@ -286,11 +288,7 @@ pub fn put_reliable(session: &zenoh::Session, key: &str, payload: Vec<u8>) -> Re
         .put(key, payload)
         .congestion_control(CongestionControl::Block)
         .wait()
-        .map_err(|e| BusError::Op {
-            op: "put",
-            key: key.to_owned(),
-            problem: e.to_string(),
-        })
+        .map_err(|e| BusError::op("put", key.to_owned(), e))
 }
 
 /// Ask every queryable matching `key` (other sessions only: this one's own queryables may
@@ -307,11 +305,7 @@ pub fn query_others(
         .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(timeout)
         .wait()
-        .map_err(|e| BusError::Op {
-            op: "get",
-            key: key.to_owned(),
-            problem: e.to_string(),
-        })?;
+        .map_err(|e| BusError::op("get", key.to_owned(), e))?;
     let mut out = Vec::new();
     while let Ok(reply) = replies.recv() {
         match reply.result() {
@@ -337,11 +331,7 @@ pub fn subscribe(
         .declare_subscriber(key)
         .callback(move |s| f(s.key_expr().as_str(), s.payload().to_bytes().into_owned()))
         .wait()
-        .map_err(|e| BusError::Op {
-            op: "subscribe",
-            key: key.to_owned(),
-            problem: e.to_string(),
-        })
+        .map_err(|e| BusError::op("subscribe", key.to_owned(), e))
 }
 
 /// Declare this node's liveliness token `alive/{role}/{node}`; it vanishes when the token is
@@ -357,11 +347,7 @@ pub fn declare_alive(
         .liveliness()
         .declare_token(&key)
         .wait()
-        .map_err(|e| BusError::Op {
-            op: "declare liveliness token",
-            key,
-            problem: e.to_string(),
-        })
+        .map_err(|e| BusError::op("declare liveliness token", key, e))
 }
 
 /// A flag set by the first SIGINT or SIGTERM, for nodes that shut down cleanly (finish or
@@ -375,11 +361,7 @@ pub fn shutdown_flag() -> Result<Arc<AtomicBool>> {
         // already set; the second sets the flag.
         signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone())
             .and_then(|_| signal_hook::flag::register(sig, flag.clone()))
-            .map_err(|e| BusError::Op {
-                op: "install signal handler",
-                key: String::new(),
-                problem: e.to_string(),
-            })?;
+            .map_err(|e| BusError::op("install signal handler", String::new(), e))?;
     }
     Ok(flag)
 }
@@ -469,11 +451,7 @@ pub fn declare_queryable(
         .declare_queryable(key)
         .callback(f)
         .wait()
-        .map_err(|e| BusError::Op {
-            op: "declare_queryable",
-            key: key.to_owned(),
-            problem: e.to_string(),
-        })
+        .map_err(|e| BusError::op("declare_queryable", key.to_owned(), e))
 }
 
 /// Follow the liveliness tokens of `role`: `f(node, true)` for every node alive now and each
@@ -500,9 +478,5 @@ pub fn watch_alive(
             }
         })
         .wait()
-        .map_err(|e| BusError::Op {
-            op: "liveliness subscribe",
-            key,
-            problem: e.to_string(),
-        })
+        .map_err(|e| BusError::op("liveliness subscribe", key, e))
 }

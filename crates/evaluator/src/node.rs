@@ -71,14 +71,6 @@ impl Dropped {
     }
 }
 
-fn op_err(op: &'static str, key: &str, e: impl std::fmt::Display) -> EvaluatorError {
-    EvaluatorError::Bus(mcp_bus::BusError::Op {
-        op,
-        key: key.to_owned(),
-        problem: e.to_string(),
-    })
-}
-
 /// Runs one evaluator node until `stop` is set (SIGINT/SIGTERM in the CLI) or, with
 /// `cfg.exit_after`, after that many evaluations.
 pub fn run(
@@ -190,7 +182,7 @@ pub fn run(
         std::thread::Builder::new()
             .name("evaluate".into())
             .spawn(move || evaluation_thread(&cfg, &bridge, &job_rx, &tx, &abort))
-            .map_err(|e| op_err("spawn", "evaluate", e))?
+            .map_err(|e| mcp_bus::BusError::op("spawn", "evaluate", e))?
     };
     drop(tx);
 
@@ -215,7 +207,10 @@ pub fn run(
     drop(token);
     drop(queryables);
     drop(subs);
-    session.close().wait().map_err(|e| op_err("close", "", e))?;
+    session
+        .close()
+        .wait()
+        .map_err(|e| mcp_bus::BusError::op("close", "", e))?;
     outcome.map(|()| summary)
 }
 

@@ -208,13 +208,6 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
     let eval_key = format!("{root}/run/{part}/eval/*");
     let (tx, rx) = mpsc::channel::<Event>();
     let dropped = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let op = |op: &'static str, key: &str, e: zenoh::Error| {
-        RecorderError::Bus(mcp_bus::BusError::Op {
-            op,
-            key: key.to_owned(),
-            problem: e.to_string(),
-        })
-    };
     // Decoded samples go to the loop; anything else is counted and logged.
     let forward = |decode: fn(&str, Vec<u8>) -> std::result::Result<Event, String>| {
         let (tx, dropped) = (tx.clone(), dropped.clone());
@@ -388,6 +381,9 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
             .collect(),
         dropped_messages: dropped.load(Ordering::Relaxed),
     };
-    session.close().wait().map_err(|e| op("close", "", e))?;
+    session
+        .close()
+        .wait()
+        .map_err(|e| mcp_bus::BusError::op("close", "", e))?;
     Ok(summary)
 }
