@@ -131,33 +131,28 @@ data = "{missing}"
     let mut w1 = worker("w1");
     let _w2 = worker("w2");
 
-    // Kill w1 while it runs a trial whose learner has started.
-    wait_until(Duration::from_secs(120), || {
-        log_has(&c1_log, "leased to w1")
-    });
-    wait_until(Duration::from_secs(60), || {
-        std::fs::read_dir(sdir.join("trials"))
-            .into_iter()
-            .flatten()
-            .flatten()
-            .any(|e| log_has(&e.path().join("learner.log"), "learner starting"))
-    });
+    // Kill w1 while it runs a trial whose learner has started: one of w1's leases (the
+    // coordinator logs `<trial>: leased to w1`) whose learner.log says the learner is up.
+    let w1_running = || -> Option<std::path::PathBuf> {
+        std::fs::read_to_string(&c1_log)
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| {
+                l.strip_suffix(" (attempt 1)")
+                    .and_then(|l| l.strip_suffix(": leased to w1"))
+            })
+            .map(|trial| sdir.join("trials").join(trial).join("learner.log"))
+            .find(|log| log_has(log, "learner starting"))
+    };
+    wait_until(Duration::from_secs(180), || w1_running().is_some());
+    let w1_log = w1_running().unwrap();
     w1.kill();
     wait_until(Duration::from_secs(30), || {
         log_has(&c1_log, "worker w1 gone")
     });
     // Its learner noticed (stdin EOF) and exited instead of training on as an orphan.
     wait_until(Duration::from_secs(30), || {
-        std::fs::read_dir(sdir.join("trials"))
-            .into_iter()
-            .flatten()
-            .flatten()
-            .any(|e| {
-                log_has(
-                    &e.path().join("learner.log"),
-                    "stdin closed (its worker is gone)",
-                )
-            })
+        log_has(&w1_log, "stdin closed (its worker is gone)")
     });
 
     // Kill the coordinator once at least one trial is done, then resume it.
