@@ -1,5 +1,6 @@
 //! `mcp bench-learner`: MCP gradient steps/s with the paper's batch sizes, split into the
-//! model update (a) and the policy update (b) (paper Table 10), plus pre-training times.
+//! model update (a) and the policy update (b) (paper Table 10), plus pre-training times;
+//! with `--baselines`, the Table 2 baselines' steps/s beside MCP's (paper Table 9).
 
 use anyhow::Result;
 use clap::Args;
@@ -7,7 +8,7 @@ use mcp_dataset::{Dataset, Preferences};
 use mcp_learner::data::TrainData;
 use mcp_learner::device::{backend_name, training_device};
 use mcp_learner::progress::Quiet;
-use mcp_learner::{LearnerConfig, Mcp, pretrain};
+use mcp_learner::{Algorithm, Iql, LearnerConfig, Mcp, pretrain};
 use serde_json::{Map, Value, json};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -26,6 +27,10 @@ pub struct BenchLearnerArgs {
     /// Override config fields (e.g. `reward.epochs=30` to shorten pre-training).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+    /// Also time the Table 2 baselines (oracle, mr, ipl, pt) in the same run (paper Table 9):
+    /// their reward-model training (`prepare`) and IQL steps/s.
+    #[arg(long)]
+    pub baselines: bool,
     /// Write the figures to this JSON file (SPEC §9).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -115,6 +120,46 @@ pub fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
         fields.insert(format!("{prefix}mcp_steps_per_s"), json!(sps));
         fields.insert(format!("{prefix}model_update_ms"), json!(model_s * 1e3));
         fields.insert(format!("{prefix}policy_update_ms"), json!(policy_s * 1e3));
+    }
+    if a.baselines {
+        let mcp_sps = fields
+            .get("mcp_steps_per_s")
+            .and_then(Value::as_f64)
+            .unwrap_or(f64::NAN);
+        let mcp_prepare = hat.reward_report.seconds + hat.dynamics_report.seconds;
+        fields.insert(
+            "mcp_100k_min".into(),
+            json!((mcp_prepare + 1e5 / mcp_sps) / 60.0),
+        );
+        for alg in [
+            Algorithm::Oracle,
+            Algorithm::Mr,
+            Algorithm::Ipl,
+            Algorithm::Pt,
+        ] {
+            let name = alg.name();
+            let bcfg = LearnerConfig {
+                algorithm: alg,
+                ..cfg.clone()
+            };
+            let t = Instant::now();
+            let (objective, _) = mcp_learner::iql::objective(&bcfg, &data, &device, &mut Quiet)?;
+            let prepare_s = t.elapsed().as_secs_f64();
+            let mut iql = Iql::new(bcfg, data.clone(), objective, device.clone())?;
+            for _ in 0..10 {
+                iql.train_step()?;
+            }
+            let sps = 1.0 / time_n(a.steps, || iql.train_step().map(|_| ()).map_err(Into::into))?;
+            println!(
+                "{name:>10}: {sps:6.1} steps/s  (reward model / preparation {prepare_s:.1} s)"
+            );
+            fields.insert(format!("{name}_steps_per_s"), json!(sps));
+            fields.insert(format!("{name}_prepare_s"), json!(prepare_s));
+            fields.insert(
+                format!("{name}_100k_min"),
+                json!((prepare_s + 1e5 / sps) / 60.0),
+            );
+        }
     }
     if let Some(out) = &a.out {
         crate::results::write(out, fields)?;

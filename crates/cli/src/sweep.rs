@@ -3,9 +3,12 @@
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use mcp_sweep::coordinator::{self, CoordinatorConfig};
+use mcp_sweep::report;
 use mcp_sweep::spec::SweepSpec;
+use mcp_sweep::state::Journal;
 use mcp_sweep::worker::WorkerConfig;
-use std::path::PathBuf;
+use serde_json::json;
+use std::path::{Path, PathBuf};
 
 #[derive(Args, Debug)]
 pub struct SweepArgs {
@@ -47,6 +50,24 @@ enum SweepCommand {
     Resume {
         #[command(flatten)]
         coord: CoordArgs,
+    },
+    /// Write a sweep's results from its journal (also while it runs): results.md (tables),
+    /// results.csv, results.json and the curve plots in the sweep's directory.
+    Report {
+        /// The sweep's directory (holds journal.jsonl and spec.toml).
+        #[arg(long)]
+        dir: PathBuf,
+        /// Also write Table 3's layout as JSON here (one entry per value of each varying
+        /// field: mean, std, seeds), e.g. docs/results/sweep-table3.json.
+        #[arg(long)]
+        sensitivity_out: Option<PathBuf>,
+        /// Also write Table 2's layout as JSON here (per task and preference count, each
+        /// algorithm's mean, std, seeds), e.g. docs/results/table2.json.
+        #[arg(long)]
+        comparison_out: Option<PathBuf>,
+        /// The command that produced the sweep, recorded in those JSON files.
+        #[arg(long)]
+        command: Option<String>,
     },
     /// Validate a sweep file and print the trials it expands to (nothing runs).
     Plan {
@@ -90,6 +111,17 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
             coordinator::resume(&cfg, stop)?;
             Ok(())
         }
+        SweepCommand::Report {
+            dir,
+            sensitivity_out,
+            comparison_out,
+            command,
+        } => report(
+            &dir,
+            sensitivity_out.as_deref(),
+            comparison_out.as_deref(),
+            command,
+        ),
         SweepCommand::Plan { spec, json } => {
             let s = SweepSpec::load(&spec)?;
             if json {
@@ -162,5 +194,47 @@ pub fn worker(a: WorkerArgs) -> Result<()> {
     let stop = mcp_bus::shutdown_flag()?;
     let n = mcp_sweep::worker::run(&cfg, stop)?;
     println!("worker done: {n} trials finished");
+    Ok(())
+}
+
+fn report(
+    dir: &Path,
+    sensitivity: Option<&Path>,
+    comparison: Option<&Path>,
+    command: Option<String>,
+) -> Result<()> {
+    let state = Journal::read(&dir.join("journal.jsonl"))?;
+    let spec = SweepSpec::load(&dir.join("spec.toml"))?;
+    coordinator::write_results(dir, &state, &spec.varying)?;
+    let results = report::per_config(&state);
+    let outputs = [
+        (
+            sensitivity,
+            report::sensitivity_json(&results, &spec.varying),
+        ),
+        (comparison, report::comparison_json(&results, &spec.varying)),
+    ];
+    for (out, mut j) in outputs {
+        let Some(out) = out else { continue };
+        let p = state.progress();
+        j["sweep"] = json!(state.sweep.as_str());
+        j["steps"] = json!({
+            "mcp": j["fixed"].get("mcp.steps").cloned(),
+            "baselines": j["fixed"].get("iql.steps").cloned(),
+        });
+        j["command"] = json!(command);
+        j["score"] = json!(
+            "per trial the mean success rate of its last 5 evaluations; mean and (population) std over seeds"
+        );
+        j["complete"] = json!(state.is_finished());
+        j["trials"] = json!({"done": p.done, "failed": p.failed, "total": p.total});
+        if let Some(parent) = out.parent() {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("creating {}", parent.display()))?;
+        }
+        std::fs::write(out, serde_json::to_string_pretty(&j)? + "\n")
+            .with_context(|| format!("writing {}", out.display()))?;
+        println!("wrote {}", out.display());
+    }
     Ok(())
 }

@@ -6,12 +6,13 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use mcp_dataset::{Dataset, Preferences};
-use mcp_learner::checkpoint::{load_pretrained, save_pretrained};
+use mcp_learner::checkpoint::{load_pretrained, pretrained_name, save_pretrained};
+use mcp_learner::config::algorithm_overrides;
 use mcp_learner::data::TrainData;
 use mcp_learner::device::{backend_name, training_device};
 use mcp_learner::progress::Progress;
 use mcp_learner::snapshot::make_snapshot;
-use mcp_learner::{LearnerConfig, Mcp, pretrain};
+use mcp_learner::{Algorithm, Iql, LearnerConfig, Mcp, Trainer, pretrain};
 use mcp_proto::keys::Id;
 use mcp_proto::msg::{PolicySnapshot, TrainingMetrics};
 use std::io::Write;
@@ -41,7 +42,12 @@ pub struct TrainArgs {
     /// Override one config field, e.g. `--set mcp.lambda1=3` (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Shorthands for `--set seed=N` and `--set mcp.steps=N`.
+    /// The learner: mcp (default), a Table 2 baseline (oracle, mr, ipl, pt) or an MCP
+    /// ablation of Figure 2a (mcp-no-e1, mcp-no-e2, mcp-no-relative, mcp-value).
+    #[arg(long)]
+    pub algorithm: Option<String>,
+    /// Shorthands for `--set seed=N` and the steps of the run's algorithm
+    /// (`mcp.steps`, or `iql.steps` for the baselines).
     #[arg(long)]
     pub seed: Option<u64>,
     #[arg(long)]
@@ -63,6 +69,11 @@ pub struct TrainArgs {
     /// Stop (as if killed) after this many steps of this process — for tests of `--resume`.
     #[arg(long, hide = true)]
     pub stop_after: Option<u64>,
+    /// A directory of pretrained r̂, P̂ shared between runs: steps 1–2 are loaded from it
+    /// when a run with the same data, seed and reward/dynamics config trained them before,
+    /// and saved to it otherwise (sweep workers pass their sweep's).
+    #[arg(long)]
+    pub pretrained_cache: Option<PathBuf>,
     /// Exit at once when stdin reaches EOF: a sweep worker holds the other end, so its
     /// learner dies with it (even by SIGKILL) instead of training on as an orphan. The last
     /// checkpoint stays valid.
@@ -155,13 +166,17 @@ fn run_config(a: &TrainArgs, task: &str, dir: &Path) -> Result<LearnerConfig> {
     }
     if let Some(s) = a.steps {
         sets.push(format!("mcp.steps={s}"));
+        sets.push(format!("iql.steps={s}"));
+    }
+    if let Some(name) = &a.algorithm {
+        sets.extend(algorithm_overrides(name).context("--algorithm")?);
     }
     if a.resume {
         let text = std::fs::read_to_string(&saved)
             .with_context(|| format!("--resume: {} is missing", saved.display()))?;
         let only_steps: Vec<String> = sets
             .iter()
-            .filter(|s| s.starts_with("mcp.steps="))
+            .filter(|s| s.starts_with("mcp.steps=") || s.starts_with("iql.steps="))
             .cloned()
             .collect();
         if only_steps.len() != sets.len() || a.config.is_some() {
@@ -224,7 +239,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let prefs = Preferences::load(&a.prefs, &dataset)?;
     let data = TrainData::new(&dataset, &prefs)?;
     let device = training_device();
-    tracing::info!(backend = backend_name(), %task, run = %run_id, steps = cfg.mcp.steps, "learner starting");
+    tracing::info!(backend = backend_name(), %task, run = %run_id, algorithm = cfg.algorithm.name(), steps = cfg.algorithm.steps(&cfg), "learner starting");
     let mut bus = match &a.router {
         Some(r) => {
             let mut b = mcp_bus::Bus::connect(r).context("connecting to the router")?;
@@ -240,106 +255,66 @@ pub fn train(a: TrainArgs) -> Result<()> {
         last_publish: None,
     };
 
-    let pre_path = dir.join("pretrained.bin");
-    let cached = if pre_path.exists() {
-        load_pretrained(&pre_path, &cfg, &data)?
-    } else {
-        None
+    let mut trainer: Box<dyn Trainer> = match cfg.algorithm {
+        Algorithm::Mcp => Box::new(mcp_trainer(&a, &cfg, data, &device, &mut bar, &task)?),
+        _ => baseline_trainer(&a, &cfg, data, &device, &mut bar, &task)?,
     };
-    let hat = match cached {
-        Some(h) => {
-            tracing::info!("reusing r̂, P̂ from {}", pre_path.display());
-            h
-        }
-        None => {
-            let h = pretrain(&cfg, &data, &device, &mut bar)?;
-            save_pretrained(&pre_path, &cfg, &data, &h)?;
-            h
-        }
-    };
-    let report = serde_json::json!({
-        "task": task, "backend": backend_name(),
-        "data_success": data.episode_success,
-        "reward": hat.reward_report, "dynamics": hat.dynamics_report,
-    });
-    std::fs::write(
-        dir.join("pretrain.json"),
-        serde_json::to_string_pretty(&report)?,
-    )
-    .context("writing pretrain.json")?;
-    println!(
-        "reward MLE: holdout accuracy {} ({} pairs), {:.1} s; dynamics MLE: {} epochs, elite holdout MSE {:.4}, {:.1} s",
-        hat.reward_report
-            .holdout_accuracy
-            .map(|x| format!("{:.1} %", 100.0 * x))
-            .unwrap_or_else(|| "n/a".into()),
-        hat.reward_report.holdout_pairs,
-        hat.reward_report.seconds,
-        hat.dynamics_report.epochs,
-        hat.dynamics_report.elite_mse,
-        hat.dynamics_report.seconds
-    );
-
-    let mut mcp = if a.resume && ckpt.exists() {
-        let m = Mcp::resume(cfg.clone(), data, hat, device, &ckpt)?;
-        tracing::info!(step = m.step_count(), "resumed from {}", ckpt.display());
-        m
-    } else {
-        Mcp::new(cfg.clone(), data, hat, device)?
-    };
-    let norm = mcp.data().norm.clone();
-    let total = mcp.total_steps();
+    drop(bar);
+    let algorithm = trainer.algorithm().name();
+    let norm = trainer.data().norm.clone();
+    let total = trainer.total_steps();
     let mut metrics_file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(dir.join("learner-metrics.jsonl"))
         .context("opening learner-metrics.jsonl")?;
-    let publish_snapshot =
-        |mcp: &Mcp, bus: &mut Option<mcp_bus::Bus>, step: u64| -> Result<PolicySnapshot> {
-            let scheduled = step.is_multiple_of(a.snapshot_every) || step == total;
-            let snap = make_snapshot(
-                mcp.policy(),
-                &norm,
-                run_id.clone(),
-                step,
-                scheduled,
-                "mcp",
-                &task,
-            )?;
-            let bytes = mcp_proto::codec::encode(&snap)?;
-            std::fs::write(snapshot_path(&dir, step), &bytes).context("writing snapshot")?;
-            if let Some(b) = bus.as_mut() {
-                b.publish_snapshot(&snap, bytes)?;
-            }
-            Ok(snap)
-        };
-    if mcp.step_count() == 0 {
-        publish_snapshot(&mcp, &mut bus, 0)?;
+    let publish_snapshot = |trainer: &dyn Trainer,
+                            bus: &mut Option<mcp_bus::Bus>,
+                            step: u64|
+     -> Result<PolicySnapshot> {
+        let scheduled = step.is_multiple_of(a.snapshot_every) || step == total;
+        let snap = make_snapshot(
+            trainer.policy(),
+            &norm,
+            run_id.clone(),
+            step,
+            scheduled,
+            algorithm,
+            &task,
+        )?;
+        let bytes = mcp_proto::codec::encode(&snap)?;
+        std::fs::write(snapshot_path(&dir, step), &bytes).context("writing snapshot")?;
+        if let Some(b) = bus.as_mut() {
+            b.publish_snapshot(&snap, bytes)?;
+        }
+        Ok(snap)
+    };
+    if trainer.step_count() == 0 {
+        publish_snapshot(trainer.as_ref(), &mut bus, 0)?;
     }
-    let bar = progress_bar("mcp", total);
-    bar.set_position(mcp.step_count());
-    let start_step = mcp.step_count();
+    let bar = progress_bar(algorithm, total);
+    bar.set_position(trainer.step_count());
+    let start_step = trainer.step_count();
     let loop_t0 = Instant::now();
     let mut last = std::collections::BTreeMap::new();
-    while mcp.step_count() < total {
-        let m = mcp.train_step()?;
+    while trainer.step_count() < total {
+        let m = trainer.train_step()?;
         last.extend(m.values);
         let step = m.step;
         bar.set_position(step);
         if step.is_multiple_of(100) || step == total {
             let sps = (step - start_step) as f64 / loop_t0.elapsed().as_secs_f64().max(1e-9);
-            bar.set_message(format!(
-                "q {:.3} bc {:.4} e1 {:.3} e2 {:.3}",
-                last.get("q_model").copied().unwrap_or(f64::NAN),
-                last.get("bc").copied().unwrap_or(f64::NAN),
-                last.get("e1").copied().unwrap_or(f64::NAN),
-                last.get("e2").copied().unwrap_or(f64::NAN)
-            ));
+            let msg: Vec<String> = trainer
+                .headline()
+                .iter()
+                .map(|k| format!("{k} {:.4}", last.get(*k).copied().unwrap_or(f64::NAN)))
+                .collect();
+            bar.set_message(msg.join(" "));
             let tm = TrainingMetrics {
                 run_id: run_id.clone(),
                 step,
                 total_steps: total,
-                phase: "mcp".into(),
+                phase: algorithm.into(),
                 steps_per_s: sps,
                 wall_s: t0.elapsed().as_secs_f64(),
                 snapshot_every: a.snapshot_every,
@@ -356,14 +331,14 @@ pub fn train(a: TrainArgs) -> Result<()> {
             }
         }
         if step.is_multiple_of(a.snapshot_every) || step == total {
-            publish_snapshot(&mcp, &mut bus, step)?;
+            publish_snapshot(trainer.as_ref(), &mut bus, step)?;
         }
         if step.is_multiple_of(a.checkpoint_every) || step == total {
-            mcp.save_checkpoint(&ckpt)?;
+            trainer.save_checkpoint(&ckpt)?;
         }
         if stop.load(std::sync::atomic::Ordering::SeqCst) {
             bar.abandon();
-            mcp.save_checkpoint(&ckpt)?;
+            trainer.save_checkpoint(&ckpt)?;
             println!(
                 "interrupted at step {step}: checkpoint saved; continue with the same command and --resume"
             );
@@ -454,6 +429,8 @@ pub fn bc(a: BcArgs) -> Result<()> {
         router: None,
         linger: 0,
         stop_after: None,
+        algorithm: None,
+        pretrained_cache: None,
         exit_with_stdin: false,
     };
     let task = task_of(&targs)?;
@@ -511,4 +488,114 @@ pub fn bc(a: BcArgs) -> Result<()> {
         a.run_dir.join("snapshots").display()
     );
     Ok(())
+}
+
+/// MCP's trainer: steps 1–2 (from the run dir's or the shared cache, else trained and
+/// cached), then a fresh loop or the checkpoint's.
+fn mcp_trainer(
+    a: &TrainArgs,
+    cfg: &LearnerConfig,
+    data: TrainData,
+    device: &mcp_learner::device::Device,
+    bar: &mut Bar<'_>,
+    task: &str,
+) -> Result<Mcp> {
+    let dir = &a.run_dir;
+    let pre_path = dir.join("pretrained.bin");
+    let shared = a
+        .pretrained_cache
+        .as_ref()
+        .map(|c| c.join(pretrained_name(cfg, &data)));
+    let mut cached = None;
+    for p in std::iter::once(&pre_path).chain(shared.as_ref()) {
+        if cached.is_none() && p.exists() {
+            cached = load_pretrained(p, cfg, &data)?.map(|h| (h, p.clone()));
+        }
+    }
+    let hat = match cached {
+        Some((h, from)) => {
+            tracing::info!("reusing r̂, P̂ from {}", from.display());
+            if from != pre_path {
+                save_pretrained(&pre_path, cfg, &data, &h)?;
+            }
+            h
+        }
+        None => {
+            let h = pretrain(cfg, &data, device, bar)?;
+            save_pretrained(&pre_path, cfg, &data, &h)?;
+            if let Some(p) = &shared {
+                if let Some(parent) = p.parent() {
+                    std::fs::create_dir_all(parent)
+                        .with_context(|| format!("creating {}", parent.display()))?;
+                }
+                save_pretrained(p, cfg, &data, &h)?;
+            }
+            h
+        }
+    };
+    let report = serde_json::json!({
+        "task": task, "backend": backend_name(),
+        "data_success": data.episode_success,
+        "reward": hat.reward_report, "dynamics": hat.dynamics_report,
+    });
+    std::fs::write(
+        dir.join("pretrain.json"),
+        serde_json::to_string_pretty(&report)?,
+    )
+    .context("writing pretrain.json")?;
+    println!(
+        "reward MLE: holdout accuracy {} ({} pairs), {:.1} s; dynamics MLE: {} epochs, elite holdout MSE {:.4}, {:.1} s",
+        hat.reward_report
+            .holdout_accuracy
+            .map(|x| format!("{:.1} %", 100.0 * x))
+            .unwrap_or_else(|| "n/a".into()),
+        hat.reward_report.holdout_pairs,
+        hat.reward_report.seconds,
+        hat.dynamics_report.epochs,
+        hat.dynamics_report.elite_mse,
+        hat.dynamics_report.seconds
+    );
+
+    let ckpt = dir.join("checkpoint.bin");
+    Ok(if a.resume && ckpt.exists() {
+        let m = Mcp::resume(cfg.clone(), data, hat, device.clone(), &ckpt)?;
+        tracing::info!(step = m.step_count(), "resumed from {}", ckpt.display());
+        m
+    } else {
+        Mcp::new(cfg.clone(), data, hat, device.clone())?
+    })
+}
+
+/// A baseline's trainer: its reward model (MR, PT) or none (Oracle, IPL), then IQL; on
+/// `--resume` the checkpoint holds the relabelled rewards, so nothing retrains.
+fn baseline_trainer(
+    a: &TrainArgs,
+    cfg: &LearnerConfig,
+    data: TrainData,
+    device: &mcp_learner::device::Device,
+    bar: &mut Bar<'_>,
+    task: &str,
+) -> Result<Box<dyn Trainer>> {
+    let ckpt = a.run_dir.join("checkpoint.bin");
+    if a.resume && ckpt.exists() {
+        let t = Iql::resume(cfg.clone(), data, device.clone(), &ckpt)?;
+        tracing::info!(step = t.step_count(), "resumed from {}", ckpt.display());
+        return Ok(Box::new(t));
+    }
+    let (objective, report) = mcp_learner::iql::objective(cfg, &data, device, bar)?;
+    let report = serde_json::json!({
+        "task": task, "backend": backend_name(), "algorithm": cfg.algorithm.name(),
+        "data_success": data.episode_success, "reward_model": report,
+    });
+    std::fs::write(
+        a.run_dir.join("pretrain.json"),
+        serde_json::to_string_pretty(&report)?,
+    )
+    .context("writing pretrain.json")?;
+    Ok(Box::new(Iql::new(
+        cfg.clone(),
+        data,
+        objective,
+        device.clone(),
+    )?))
 }

@@ -74,6 +74,18 @@ fn pretrain_key(cfg: &LearnerConfig) -> String {
     )
 }
 
+/// A name for r̂, P̂ trained from this data with this config: equal names mean the same
+/// steps 1–2 (the same data fingerprint, seed and reward/dynamics config), so runs that
+/// differ only in step-3 settings (λ1, λ2, …) can share one pretrained file.
+pub fn pretrained_name(cfg: &LearnerConfig, data: &TrainData) -> String {
+    // FNV-1a over the key: stable across builds and platforms, unlike `DefaultHasher`.
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in pretrain_key(cfg).bytes() {
+        h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("pretrained-{:016x}-{h:016x}.bin", data.fingerprint)
+}
+
 /// Decode a file of ours and check its magic, version and data fingerprint.
 fn open<T: serde::de::DeserializeOwned>(
     path: &Path,
@@ -294,5 +306,96 @@ impl Mcp {
         mcp.rng = rng;
         mcp.step = file.step;
         Ok(mcp)
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct IqlCheckpointFile {
+    magic: String,
+    version: u32,
+    fingerprint: u64,
+    config: String,
+    step: u64,
+    rng_seed: [u8; 32],
+    rng_stream: u64,
+    rng_word_pos: u128,
+    q: Vec<u8>,
+    q_target: Vec<u8>,
+    v: Vec<u8>,
+    policy: Vec<u8>,
+    q_optim: Vec<u8>,
+    v_optim: Vec<u8>,
+    pi_optim: Vec<u8>,
+    /// The (normalised) rewards Q is fitted to; `None` for IPL. Kept so that a resumed MR or
+    /// PT run does not retrain its reward model.
+    rewards: Option<Vec<f32>>,
+}
+
+impl crate::iql::Iql {
+    /// Write the loop state atomically, with the rewards it trains on.
+    pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        let file = IqlCheckpointFile {
+            magic: MAGIC.into(),
+            version: CKPT_VERSION,
+            fingerprint: self.data.fingerprint,
+            config: self.cfg.to_toml(),
+            step: self.step,
+            rng_seed: self.rng.get_seed(),
+            rng_stream: self.rng.get_stream(),
+            rng_word_pos: self.rng.get_word_pos(),
+            q: module_bytes(&self.q)?,
+            q_target: module_bytes(&self.q_target)?,
+            v: module_bytes(&self.v)?,
+            policy: module_bytes(&self.policy)?,
+            q_optim: optim_bytes(&self.q_optim)?,
+            v_optim: optim_bytes(&self.v_optim)?,
+            pi_optim: optim_bytes(&self.pi_optim)?,
+            rewards: match &self.objective {
+                crate::iql::QObjective::Rewards(r) => Some(r.clone()),
+                crate::iql::QObjective::Preferences => None,
+            },
+        };
+        let bytes = bincode::serde::encode_to_vec(&file, bin()).map_err(|e| ckpt_err(path, e))?;
+        write_atomic(path, &bytes)
+    }
+
+    /// Continue a baseline run; the config must be the saved one (except `iql.steps`).
+    pub fn resume(
+        cfg: LearnerConfig,
+        data: TrainData,
+        device: Device,
+        path: &Path,
+    ) -> Result<Self> {
+        let file: IqlCheckpointFile = open(path, "checkpoint", &data, |f: &IqlCheckpointFile| {
+            (&f.magic, f.version, f.fingerprint)
+        })?;
+        let mut saved: LearnerConfig =
+            toml::from_str(&file.config).map_err(|e| ckpt_err(path, format!("config: {e}")))?;
+        saved.iql.steps = cfg.iql.steps;
+        if saved != cfg {
+            return Err(ckpt_err(
+                path,
+                "it was written with a different config; resume with the run's own config",
+            ));
+        }
+        let objective = match file.rewards {
+            Some(r) => crate::iql::QObjective::Rewards(r),
+            None => crate::iql::QObjective::Preferences,
+        };
+        let mut t = crate::iql::Iql::new(cfg, data, objective, device.clone())?;
+        let inner = device.inner();
+        t.q = load_module(t.q.clone(), &file.q, "q")?;
+        t.q_target = load_module(t.q_target.clone().fork(&inner), &file.q_target, "q_target")?;
+        t.v = load_module(t.v.clone(), &file.v, "v")?;
+        t.policy = load_module(t.policy.clone(), &file.policy, "policy")?;
+        t.q_optim = load_optim(t.q_optim, &file.q_optim, path)?;
+        t.v_optim = load_optim(t.v_optim, &file.v_optim, path)?;
+        t.pi_optim = load_optim(t.pi_optim, &file.pi_optim, path)?;
+        t.step = file.step;
+        let mut rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(file.rng_seed);
+        rng.set_stream(file.rng_stream);
+        rng.set_word_pos(file.rng_word_pos);
+        t.rng = rng;
+        Ok(t)
     }
 }

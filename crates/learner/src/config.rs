@@ -9,6 +9,8 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
+    /// Which learner runs: MCP or one of the paper's Table 2 baselines.
+    pub algorithm: Algorithm,
     /// Seeds every random draw of the run (initialisation, batches, noise).
     pub seed: u64,
     /// Step 1: reward MLE.
@@ -17,6 +19,201 @@ pub struct LearnerConfig {
     pub dynamics: DynamicsConfig,
     /// Steps 3(a)–(b): the MCP loop.
     pub mcp: McpConfig,
+    /// IQL, the offline RL of the Oracle, MR and PT baselines.
+    pub iql: IqlConfig,
+    /// IPL's inverse-Bellman preference objective (its Q, V, π train as in IQL).
+    pub ipl: IplConfig,
+    /// PT's preference-transformer reward model.
+    pub pt: PtConfig,
+}
+
+/// The learner of a run: MCP, or a baseline of the paper's Table 2 (SPEC §3).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Algorithm {
+    /// Algorithm 2 (steps 1–3).
+    #[default]
+    Mcp,
+    /// IQL on the dataset's true rewards (an upper reference, no preferences).
+    Oracle,
+    /// The step-1 reward ensemble relabels the data, then IQL.
+    Mr,
+    /// Inverse Preference Learning: Q fitted to preferences through the inverse Bellman
+    /// operator, no reward model, IQL's V and π.
+    Ipl,
+    /// A preference-transformer reward model relabels the data, then IQL.
+    Pt,
+}
+
+impl Algorithm {
+    pub const ALL: [Algorithm; 5] = [Self::Mcp, Self::Oracle, Self::Mr, Self::Ipl, Self::Pt];
+
+    /// The name used in configs, sweep files, snapshots and results (`"mcp"`, `"oracle"`, …).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Mcp => "mcp",
+            Self::Oracle => "oracle",
+            Self::Mr => "mr",
+            Self::Ipl => "ipl",
+            Self::Pt => "pt",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|a| a.name() == name)
+    }
+
+    /// Gradient steps of a run with this config.
+    pub fn steps(self, cfg: &LearnerConfig) -> u64 {
+        match self {
+            Self::Mcp => cfg.mcp.steps,
+            _ => cfg.iql.steps,
+        }
+    }
+}
+
+/// The names a run or a sweep may give as its algorithm: the five learners, and MCP's
+/// ablations of the paper's Figure 2a, each with the config overrides it stands for
+/// (applied after any others, so the ablation holds).
+pub const ALGORITHM_PRESETS: &[(&str, &[&str])] = &[
+    ("mcp", &["algorithm=mcp"]),
+    ("oracle", &["algorithm=oracle"]),
+    ("mr", &["algorithm=mr"]),
+    ("ipl", &["algorithm=ipl"]),
+    ("pt", &["algorithm=pt"]),
+    // Figure 2a: no reward deviation term E1 …
+    ("mcp-no-e1", &["algorithm=mcp", "mcp.lambda1=0.0"]),
+    // … no dynamics deviation term E2 …
+    ("mcp-no-e2", &["algorithm=mcp", "mcp.lambda2=0.0"]),
+    // … no relative performance (the −R_sub term dropped) …
+    ("mcp-no-relative", &["algorithm=mcp", "mcp.relative=false"]),
+    // … and a value-based planner (a TD critic instead of the model rollout return).
+    ("mcp-value", &["algorithm=mcp", "mcp.planner=\"value\""]),
+];
+
+/// The overrides of an algorithm name ([`ALGORITHM_PRESETS`]), or an error listing the names.
+pub fn algorithm_overrides(name: &str) -> Result<Vec<String>, LearnerError> {
+    ALGORITHM_PRESETS
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, o)| o.iter().map(|s| s.to_string()).collect())
+        .ok_or_else(|| {
+            let known: Vec<&str> = ALGORITHM_PRESETS.iter().map(|p| p.0).collect();
+            LearnerError::Config(format!(
+                "unknown algorithm `{name}` (known: {})",
+                known.join(", ")
+            ))
+        })
+}
+
+/// IQL (Kostrikov et al., 2021) as the paper's Table 5 and SPEC §3 set it: Q (twin), V and π
+/// 2×256 ReLU, Adam 3e-4, batch 256, γ 0.99, target τ 0.005, β 3, expectile 0.7, rewards
+/// min-max normalised to [0, 1].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IqlConfig {
+    /// Gradient steps (each updates V, π and Q once).
+    pub steps: u64,
+    pub hidden: Vec<usize>,
+    pub activation: Activation,
+    pub lr: f64,
+    pub batch: usize,
+    pub gamma: f64,
+    pub target_tau: f64,
+    /// β, the inverse temperature of the advantage weights exp(β·A).
+    pub beta: f64,
+    /// τ of the expectile loss of V.
+    pub expectile: f64,
+    /// Cap on the advantage weights (IQL's 100).
+    pub max_weight: f64,
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+}
+
+impl Default for IqlConfig {
+    fn default() -> Self {
+        Self {
+            steps: 100_000,
+            hidden: vec![256; 2],
+            activation: Activation::Relu,
+            lr: 3e-4,
+            batch: 256,
+            gamma: 0.99,
+            target_tau: 0.005,
+            beta: 3.0,
+            expectile: 0.7,
+            max_weight: 100.0,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+        }
+    }
+}
+
+/// IPL (Hejna & Sadigh, 2023) with the paper's Table 5 values: Q, V, π 3×256, β 4,
+/// expectile 0.7, reward regulariser λ 3e-4, segments subsampled to 16 steps. Learning
+/// rate, batch, γ and target τ are IQL's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IplConfig {
+    pub hidden: Vec<usize>,
+    pub beta: f64,
+    pub expectile: f64,
+    /// λ of the χ² regulariser λ·E[r_Q²] on the implied rewards.
+    pub reg_lambda: f64,
+    /// Each preference segment is cut to a random window of this many steps (both segments of
+    /// a pair at the same offset).
+    pub subsample: usize,
+    /// Preference pairs per step.
+    pub pref_batch: usize,
+}
+
+impl Default for IplConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![256; 3],
+            beta: 4.0,
+            expectile: 0.7,
+            reg_lambda: 3e-4,
+            subsample: 16,
+            // Not given by the paper; small enough that IPL runs near IQL's speed on a CPU.
+            pref_batch: 16,
+        }
+    }
+}
+
+/// The Preference Transformer (Kim et al., 2023) reward model, with the paper's Table 5
+/// values: 1 causal layer, 4 heads, embedding 256, AdamW. The paper gives no epochs, lr or
+/// batch; these follow the PT authors' code where known (lr 1e-4, weight decay 1e-4,
+/// dropout 0.1) and MCP's reward model otherwise.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PtConfig {
+    pub layers: usize,
+    pub heads: usize,
+    pub embed: usize,
+    pub dropout: f64,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Preference pairs per batch.
+    pub batch: usize,
+    pub epochs: usize,
+    pub holdout_frac: f64,
+}
+
+impl Default for PtConfig {
+    fn default() -> Self {
+        Self {
+            layers: 1,
+            heads: 4,
+            embed: 256,
+            dropout: 0.1,
+            lr: 1e-4,
+            weight_decay: 1e-4,
+            batch: 64,
+            epochs: 100,
+            holdout_frac: 0.1,
+        }
+    }
 }
 
 /// Step 1 — Bradley–Terry reward ensemble (paper Table 5).
@@ -347,6 +544,50 @@ impl LearnerConfig {
         }
         if m.policy_grad == PolicyGrad::Reinforce && m.planner == Planner::Value {
             return bad("mcp.policy_grad = \"reinforce\" needs planner = \"model\"".into());
+        }
+        let (q, ipl, pt) = (&self.iql, &self.ipl, &self.pt);
+        if q.hidden.is_empty() || ipl.hidden.is_empty() || q.batch == 0 || ipl.pref_batch == 0 {
+            return bad("iql/ipl: hidden, batch and pref_batch must be non-empty".into());
+        }
+        for (name, v) in [
+            ("iql.expectile", q.expectile),
+            ("ipl.expectile", ipl.expectile),
+        ] {
+            if !(v > 0.0 && v < 1.0) {
+                return bad(format!("{name} = {v} must be in (0, 1)"));
+            }
+        }
+        for (name, v) in [
+            ("iql.lr", q.lr),
+            ("iql.beta", q.beta),
+            ("iql.max_weight", q.max_weight),
+            ("ipl.beta", ipl.beta),
+            ("pt.lr", pt.lr),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("{name} = {v} must be finite and > 0"));
+            }
+        }
+        if !(0.0..=1.0).contains(&q.gamma) || !(0.0..=1.0).contains(&q.target_tau) {
+            return bad("iql.gamma and iql.target_tau must be in [0, 1]".into());
+        }
+        if !(ipl.reg_lambda.is_finite() && ipl.reg_lambda >= 0.0) || ipl.subsample == 0 {
+            return bad("ipl.reg_lambda must be ≥ 0 and ipl.subsample ≥ 1".into());
+        }
+        if pt.layers == 0 || pt.heads == 0 || pt.embed == 0 || pt.batch == 0 || pt.epochs == 0 {
+            return bad("pt: layers, heads, embed, batch and epochs must be ≥ 1".into());
+        }
+        if !pt.embed.is_multiple_of(pt.heads) {
+            return bad(format!(
+                "pt.embed = {} must be a multiple of pt.heads = {}",
+                pt.embed, pt.heads
+            ));
+        }
+        if !(0.0..0.9).contains(&pt.holdout_frac) || !(0.0..1.0).contains(&pt.dropout) {
+            return bad("pt.holdout_frac must be in [0, 0.9) and pt.dropout in [0, 1)".into());
+        }
+        if q.log_std_min >= q.log_std_max {
+            return bad("iql.log_std_min must be below log_std_max".into());
         }
         Ok(())
     }

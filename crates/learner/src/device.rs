@@ -1,6 +1,6 @@
 //! The compute backend, chosen at build time by cargo feature (`flex` by default).
 
-use burn::tensor::Device;
+pub use burn::tensor::Device;
 
 #[cfg(not(any(feature = "flex", feature = "ndarray")))]
 compile_error!(

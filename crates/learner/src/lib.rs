@@ -6,6 +6,9 @@
 //! - [`conservative_update`] — step 4(a), conservative model update of r, P;
 //! - [`policy_update`] — step 4(b), policy update with BC weight λb and a KL trust region.
 //!
+//! The paper's Table 2 baselines: [`iql`] (IQL for Oracle, MR and PT, and IPL's preference
+//! objective for Q) and [`pt`] (the preference-transformer reward model).
+//!
 //! [`mcp::Mcp`] holds a run's state and steps it; [`checkpoint`] saves and resumes it;
 //! [`snapshot`] turns the policy into a wire snapshot and back. Algorithm code does no
 //! networking and no file I/O beyond checkpoints.
@@ -18,14 +21,19 @@ pub mod data;
 pub mod device;
 pub mod dynamics_mle;
 pub mod error;
+pub mod iql;
 pub mod mcp;
 pub mod nets;
 pub mod policy_update;
 pub mod progress;
+pub mod pt;
 pub mod reward_mle;
 pub mod rollout;
 pub mod snapshot;
+pub mod trainer;
 
-pub use config::LearnerConfig;
+pub use config::{Algorithm, LearnerConfig};
 pub use error::{LearnerError, Result};
+pub use iql::{Iql, QObjective};
 pub use mcp::{Mcp, Pretrained, StepMetrics, pretrain};
+pub use trainer::Trainer;

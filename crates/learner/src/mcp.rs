@@ -127,7 +127,7 @@ impl std::fmt::Debug for Mcp {
     }
 }
 
-fn adam(eps: f64) -> ModuleOptimizer {
+pub(crate) fn adam(eps: f64) -> ModuleOptimizer {
     AdamConfig::new().with_epsilon(eps as f32).init()
 }
 
@@ -289,7 +289,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         path: path.display().to_string(),
         source,
     };
-    let tmp = path.with_extension("tmp");
+    // One temporary name per process, so two runs saving the same shared file cannot
+    // interleave their writes; the last rename wins with a whole file either way.
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
     {
         use std::io::Write;
         let mut f = std::fs::File::create(&tmp).map_err(io)?;

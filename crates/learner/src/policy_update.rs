@@ -225,7 +225,7 @@ fn normalised_ascent(q: Tensor<1>) -> (Tensor<1>, f64) {
 }
 
 /// target ← τ·online + (1 − τ)·target, layer by layer.
-fn soft_update(target: &EnsMlp, online: &EnsMlp, tau: f64) -> EnsMlp {
+pub(crate) fn soft_update(target: &EnsMlp, online: &EnsMlp, tau: f64) -> EnsMlp {
     let mix = |t: Tensor<3>, o: Tensor<3>| {
         Param::from_tensor(t.mul_scalar(1.0 - tau) + o.mul_scalar(tau))
     };

@@ -17,8 +17,13 @@ use mcp_proto::msg::{LeaseReply, LeaseRequest, ResultAck, TrialResult};
 use zenoh::Wait;
 use zenoh::query::Query;
 
-use crate::report::{per_config, pivot_markdown, results_json, trials_csv};
-use crate::spec::SweepSpec;
+use mcp_recorder::plot::{Series, learning_curves};
+
+use crate::report::{
+    ConfigResult, comparison_markdown, per_config, pivot_markdown, results_json, sensitivity,
+    sensitivity_markdown, trials_csv,
+};
+use crate::spec::{SweepSpec, value_text};
 use crate::state::{Event, Journal, SweepState};
 use crate::{Result, SweepError};
 
@@ -349,13 +354,19 @@ fn reply_bin<T: mcp_proto::Message>(q: &Query, key: &str, msg: &T) {
     }
 }
 
-/// `results.md` (a pivot when one or two fields vary), `results.csv`, `results.json`.
+/// `results.md` (a pivot when one or two fields vary, Table 3's sensitivity layout when
+/// several λ-like fields do), `results.csv`, `results.json`, and the mean learning curve of
+/// every configuration (`curves.png`, plus `curves-<field>.png` per sensitivity row).
 pub fn write_results(dir: &Path, state: &SweepState, varying: &[String]) -> Result<()> {
     let results = per_config(state);
     let mut md = format!("# Sweep {}\n\n", state.sweep);
+    let non_task = varying.iter().filter(|f| *f != "task").count();
+    let compares_algorithms = varying.len() > 1 && varying.iter().any(|f| f == "algorithm");
     let table = match varying {
+        _ if compares_algorithms => comparison_markdown(&results, varying, "algorithm"),
         [one] => pivot_markdown(&results, "task", one),
-        [a, b] => pivot_markdown(&results, a, b),
+        [a, b] if non_task < 2 => pivot_markdown(&results, a, b),
+        _ if non_task >= 2 => sensitivity_markdown(&results, varying),
         _ => Err("more than two varying fields: see results.csv".into()),
     };
     match table {
@@ -372,6 +383,33 @@ pub fn write_results(dir: &Path, state: &SweepState, varying: &[String]) -> Resu
         "results.json",
         serde_json::to_string_pretty(&results_json(&results)).unwrap_or_default(),
     )?;
+    let label = |c: &ConfigResult| {
+        let l: Vec<String> = varying
+            .iter()
+            .filter_map(|f| c.params.get(f).map(|v| format!("{f}={}", value_text(v))))
+            .collect();
+        format!("{} ({} seeds)", l.join(" "), c.curves.len())
+    };
+    let plot = |name: &str, configs: &[&ConfigResult]| {
+        let series: Vec<Series> = configs
+            .iter()
+            .filter(|c| !c.curves.is_empty())
+            .map(|c| Series {
+                label: label(c),
+                points: c.mean_curve(),
+            })
+            .collect();
+        let title = format!("{}: mean success over seeds", state.sweep);
+        if let Err(e) = learning_curves(&dir.join(name), &title, &series) {
+            tracing::warn!("plotting {name}: {e}");
+        }
+    };
+    plot("curves.png", &results.iter().collect::<Vec<_>>());
+    if non_task >= 2 && !compares_algorithms {
+        for (field, configs) in sensitivity(&results, varying) {
+            plot(&format!("curves-{field}.png"), &configs);
+        }
+    }
     println!("{md}results in {}", dir.display());
     Ok(())
 }

@@ -17,6 +17,8 @@ pub struct ConfigResult {
     pub params: BTreeMap<String, ParamValue>,
     /// (seed, score) of its finished trials.
     pub scores: Vec<(u64, f64)>,
+    /// (seed, curve) of its finished trials: (step, success rate) per evaluation.
+    pub curves: Vec<(u64, Vec<(u64, f64)>)>,
     pub failed: usize,
     pub unfinished: usize,
 }
@@ -31,6 +33,25 @@ impl ConfigResult {
         let m = self.scores.iter().map(|s| s.1).sum::<f64>() / n;
         let v = self.scores.iter().map(|s| (s.1 - m).powi(2)).sum::<f64>() / n;
         Some((m, v.sqrt()))
+    }
+
+    /// The mean curve over seeds, at the steps every finished trial evaluated.
+    pub fn mean_curve(&self) -> Vec<(u64, f64)> {
+        let Some((_, first)) = self.curves.first() else {
+            return Vec::new();
+        };
+        first
+            .iter()
+            .filter_map(|&(step, _)| {
+                let ys: Vec<f64> = self
+                    .curves
+                    .iter()
+                    .filter_map(|(_, c)| c.iter().find(|p| p.0 == step).map(|p| p.1))
+                    .collect();
+                (ys.len() == self.curves.len())
+                    .then(|| (step, ys.iter().sum::<f64>() / ys.len() as f64))
+            })
+            .collect()
     }
 
     fn cell(&self) -> String {
@@ -55,6 +76,7 @@ pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
                 out.push(ConfigResult {
                     params: t.spec.params.clone(),
                     scores: Vec::new(),
+                    curves: Vec::new(),
                     failed: 0,
                     unfinished: 0,
                 });
@@ -63,7 +85,10 @@ pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
         };
         let c = &mut out[idx];
         match &t.status {
-            Status::Done { score, .. } => c.scores.push((t.spec.seed, *score)),
+            Status::Done { score, curve, .. } => {
+                c.scores.push((t.spec.seed, *score));
+                c.curves.push((t.spec.seed, curve.clone()));
+            }
             Status::Failed { .. } => c.failed += 1,
             _ => c.unfinished += 1,
         }
@@ -85,7 +110,8 @@ pub fn pivot_markdown(
     col_field: &str,
 ) -> Result<String, String> {
     let rows: Vec<String> = ordered(results.iter().map(|c| text(&c.params, row_field)));
-    let cols: Vec<String> = ordered(results.iter().map(|c| text(&c.params, col_field)));
+    let mut cols: Vec<String> = ordered(results.iter().map(|c| text(&c.params, col_field)));
+    sort_numeric(&mut cols);
     let mut cells: BTreeMap<(String, String), &ConfigResult> = BTreeMap::new();
     for c in results {
         let key = (text(&c.params, row_field), text(&c.params, col_field));
@@ -127,6 +153,193 @@ pub fn pivot_markdown(
         md.push_str(&format!("| {r} | {} |\n", cells_md.join(" | ")));
     }
     Ok(md)
+}
+
+/// Sorts values by number when every one is a number (λ columns), else leaves them be.
+fn sort_numeric(values: &mut [String]) {
+    if values.iter().all(|v| v.parse::<f64>().is_ok()) {
+        values.sort_by(|a, b| {
+            let (a, b) = (
+                a.parse::<f64>().unwrap_or(0.0),
+                b.parse::<f64>().unwrap_or(0.0),
+            );
+            a.total_cmp(&b)
+        });
+    }
+}
+
+/// The sensitivity layout of the paper's Table 3: for each varying field other than the
+/// task, the configurations where every other varying field sits at its base value (the
+/// value most configurations share), so that the field varies alone. Returns (field,
+/// those configurations) per field, in the order of `varying`.
+pub fn sensitivity<'a>(
+    results: &'a [ConfigResult],
+    varying: &[String],
+) -> Vec<(String, Vec<&'a ConfigResult>)> {
+    let fields: Vec<&String> = varying.iter().filter(|f| *f != "task").collect();
+    let base: BTreeMap<&String, String> = fields
+        .iter()
+        .map(|f| {
+            let vals: Vec<String> = results.iter().map(|c| text(&c.params, f)).collect();
+            let order = ordered(vals.iter().cloned());
+            let modal = order
+                .iter()
+                .max_by_key(|v| {
+                    // Most frequent; the first seen wins a tie (max_by_key keeps the last max).
+                    let n = vals.iter().filter(|x| x == v).count();
+                    (n, std::cmp::Reverse(order.iter().position(|o| o == *v)))
+                })
+                .cloned()
+                .unwrap_or_default();
+            (*f, modal)
+        })
+        .collect();
+    fields
+        .iter()
+        .map(|f| {
+            let alone = results
+                .iter()
+                .filter(|c| {
+                    fields
+                        .iter()
+                        .all(|g| g == f || text(&c.params, g) == base[g])
+                })
+                .collect();
+            ((*f).clone(), alone)
+        })
+        .collect()
+}
+
+/// Table 3 as markdown: one table per varying field (tasks × its values, the best two of a
+/// row marked), each cell the configuration where only that field differs from the base.
+pub fn sensitivity_markdown(
+    results: &[ConfigResult],
+    varying: &[String],
+) -> Result<String, String> {
+    let mut md = String::new();
+    for (field, configs) in sensitivity(results, varying) {
+        let owned: Vec<ConfigResult> = configs.into_iter().cloned().collect();
+        md.push_str(&pivot_markdown(&owned, "task", &field)?);
+        md.push('\n');
+    }
+    Ok(md)
+}
+
+/// Table 3 as JSON: one entry per (task, field, value) with its mean, std and seeds, plus
+/// the settings every trial shares (`fixed`).
+pub fn sensitivity_json(results: &[ConfigResult], varying: &[String]) -> serde_json::Value {
+    let mut entries = Vec::new();
+    for (field, configs) in sensitivity(results, varying) {
+        let mut configs = configs;
+        configs.sort_by(|a, b| {
+            let num = |c: &ConfigResult| text(&c.params, &field).parse::<f64>().unwrap_or(f64::NAN);
+            num(a).total_cmp(&num(b))
+        });
+        for c in configs {
+            let (mean, std) = c
+                .mean_std()
+                .map_or((None, None), |(m, s)| (Some(m), Some(s)));
+            entries.push(json!({
+                "task": text(&c.params, "task"),
+                "param": field,
+                "value": c.params.get(&field).map(param_json),
+                "mean": mean,
+                "std": std,
+                "seeds": c.scores.iter().map(|s| s.0).collect::<Vec<_>>(),
+                "scores": c.scores.iter().map(|s| s.1).collect::<Vec<_>>(),
+                "failed": c.failed,
+                "unfinished": c.unfinished,
+            }));
+        }
+    }
+    json!({ "fixed": fixed_params(results), "entries": entries })
+}
+
+fn param_json(v: &ParamValue) -> serde_json::Value {
+    match v {
+        ParamValue::Bool(b) => json!(b),
+        ParamValue::Int(i) => json!(i),
+        ParamValue::Float(f) => json!(f),
+        ParamValue::Str(s) => json!(s),
+    }
+}
+
+/// The parameters every configuration shares, with their values.
+pub fn fixed_params(results: &[ConfigResult]) -> BTreeMap<String, serde_json::Value> {
+    let Some(first) = results.first() else {
+        return BTreeMap::new();
+    };
+    first
+        .params
+        .iter()
+        .filter(|(k, v)| results.iter().all(|c| c.params.get(*k) == Some(*v)))
+        .map(|(k, v)| (k.clone(), param_json(v)))
+        .collect()
+}
+
+/// The label of a configuration's row in a comparison: the values of the varying fields
+/// other than `col` and `data` (a task's dataset is coupled to it), e.g. `drawer-open-500`.
+fn row_label(c: &ConfigResult, varying: &[String], col: &str) -> String {
+    let parts: Vec<String> = varying
+        .iter()
+        .filter(|f| *f != col && *f != "data")
+        .map(|f| text(&c.params, f))
+        .collect();
+    if parts.is_empty() {
+        "all".into()
+    } else {
+        parts.join("-")
+    }
+}
+
+/// Table 2's layout: one column per value of `col` (the algorithms), one row per
+/// combination of the other varying fields (task and preference count), best two marked.
+pub fn comparison_markdown(
+    results: &[ConfigResult],
+    varying: &[String],
+    col: &str,
+) -> Result<String, String> {
+    let rows: Vec<ConfigResult> = results
+        .iter()
+        .map(|c| {
+            let mut c = c.clone();
+            let label = row_label(&c, varying, col);
+            c.params.insert("setting".into(), ParamValue::Str(label));
+            c
+        })
+        .collect();
+    pivot_markdown(&rows, "setting", col)
+}
+
+/// Table 2 as JSON: one entry per configuration with its row's fields (task, preferences,
+/// …), the `col` value, mean, std and seeds; plus the settings every trial shares.
+pub fn comparison_json(results: &[ConfigResult], varying: &[String]) -> serde_json::Value {
+    let entries: Vec<serde_json::Value> = results
+        .iter()
+        .map(|c| {
+            let (mean, std) = c
+                .mean_std()
+                .map_or((None, None), |(m, s)| (Some(m), Some(s)));
+            let mut e = serde_json::Map::new();
+            for f in varying.iter().filter(|f| *f != "data") {
+                e.insert(f.clone(), c.params.get(f).map_or(json!(null), param_json));
+            }
+            e.insert("mean".into(), json!(mean));
+            e.insert("std".into(), json!(std));
+            e.insert(
+                "seeds".into(),
+                json!(c.scores.iter().map(|s| s.0).collect::<Vec<_>>()),
+            );
+            e.insert(
+                "scores".into(),
+                json!(c.scores.iter().map(|s| s.1).collect::<Vec<_>>()),
+            );
+            e.insert("failed".into(), json!(c.failed));
+            e.insert("unfinished".into(), json!(c.unfinished));
+            serde_json::Value::Object(e)
+        })
+        .collect();
+    json!({ "fixed": fixed_params(results), "entries": entries })
 }
 
 /// Values in first-seen order, without repeats.
@@ -291,5 +504,122 @@ task = "lever-pull"
                 .unwrap_err()
                 .contains("several configurations")
         );
+    }
+
+    /// Table 3's layout from coupled (λ1, λ2) points: each row holds the configurations
+    /// where only that λ leaves the base, with numeric column order and the JSON entries.
+    #[test]
+    fn sensitivity_rows_vary_one_field_from_the_base() {
+        let spec = SweepSpec::parse(
+            r#"
+id = "t3"
+seeds = [0]
+[fixed]
+task = "drawer-open"
+data = "d.npz"
+[[coupled.l]]
+"mcp.lambda1" = 3.0
+"mcp.lambda2" = 0.03
+[[coupled.l]]
+"mcp.lambda1" = 1.0
+"mcp.lambda2" = 0.03
+[[coupled.l]]
+"mcp.lambda1" = 0.1
+"mcp.lambda2" = 0.03
+[[coupled.l]]
+"mcp.lambda1" = 1.0
+"mcp.lambda2" = 1.0
+[[coupled.l]]
+"mcp.lambda1" = 1.0
+"mcp.lambda2" = 0.003
+"#,
+            "t3.toml",
+        )
+        .unwrap();
+        let created = Event::Created {
+            sweep: spec.id.clone(),
+            trials: spec.trials.iter().map(|t| t.to_spec(&spec.id)).collect(),
+            max_attempts: 1,
+            lease_ms: 1000,
+        };
+        let mut s = SweepState::from_created(&created).unwrap();
+        let w = Id::new("w").unwrap();
+        for (i, tid) in s.order.clone().iter().enumerate() {
+            let l = s.lease(&w, 0).unwrap();
+            s.apply(&l).unwrap();
+            let Event::Leased { lease_id, .. } = l else {
+                panic!()
+            };
+            let ev = Event::Done {
+                trial: tid.clone(),
+                lease_id,
+                worker: w.clone(),
+                score: 0.1 * (i + 1) as f64,
+                curve: vec![(0, 0.0), (10, 0.1 * (i + 1) as f64)],
+            };
+            s.apply(&ev).unwrap();
+        }
+        let r = per_config(&s);
+        let rows = sensitivity(&r, &spec.varying);
+        assert_eq!(rows.len(), 2);
+        // λ2 is 0.03 in three of five points, λ1 is 1 in three: those are the base values.
+        let l1: Vec<String> = rows[0]
+            .1
+            .iter()
+            .map(|c| text(&c.params, "mcp.lambda1"))
+            .collect();
+        assert_eq!(
+            (rows[0].0.as_str(), l1),
+            (
+                "mcp.lambda1",
+                vec!["3.0".into(), "1.0".into(), "0.1".into()]
+            )
+        );
+        let l2: Vec<String> = rows[1]
+            .1
+            .iter()
+            .map(|c| text(&c.params, "mcp.lambda2"))
+            .collect();
+        assert_eq!(l2, vec!["0.03", "1.0", "0.003"]);
+        let md = sensitivity_markdown(&r, &spec.varying).unwrap();
+        assert!(
+            md.contains("| task \\ mcp.lambda1 | 0.1 | 1.0 | 3.0 |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| task \\ mcp.lambda2 | 0.003 | 0.03 | 1.0 |"),
+            "{md}"
+        );
+        // λ2 = 0.003 is the last trial, with the highest score: bold; λ2 = 1 second.
+        assert!(
+            md.contains("| drawer-open | **50.0 ± 0.0** | 20.0 ± 0.0 | _40.0 ± 0.0_ |"),
+            "{md}"
+        );
+        let j = sensitivity_json(&r, &spec.varying);
+        let e = j["entries"].as_array().unwrap();
+        assert_eq!(e.len(), 6);
+        assert_eq!(e[0]["param"], "mcp.lambda1");
+        assert_eq!(e[0]["value"], 0.1);
+        assert!((e[0]["mean"].as_f64().unwrap() - 0.3).abs() < 1e-12);
+        assert_eq!(j["fixed"]["task"], "drawer-open");
+        assert!(j["fixed"].get("mcp.lambda1").is_none());
+        assert_eq!(r[0].mean_curve(), vec![(0, 0.0), (10, 0.1)]);
+    }
+
+    #[test]
+    fn comparison_puts_each_setting_on_a_row_and_the_compared_field_in_columns() {
+        let r = per_config(&finished_state());
+        let varying = vec!["mcp.lambda1".to_string(), "data".into(), "task".into()];
+        let md = comparison_markdown(&r, &varying, "mcp.lambda1").unwrap();
+        let lines: Vec<&str> = md.lines().collect();
+        assert_eq!(lines[0], "| setting \\ mcp.lambda1 | 0.1 | 1.0 | 10.0 |");
+        assert!(lines[2].starts_with("| drawer-open |") && lines[3].starts_with("| lever-pull |"));
+        let j = comparison_json(&r, &varying);
+        let e = j["entries"].as_array().unwrap();
+        assert_eq!(e.len(), 6);
+        assert_eq!(e[0]["task"], "drawer-open");
+        assert_eq!(e[0]["mcp.lambda1"], 0.1);
+        assert!(e[0].get("data").is_none());
+        assert_eq!(e[0]["seeds"], json!([0, 1]));
     }
 }

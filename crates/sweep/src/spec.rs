@@ -54,8 +54,13 @@ pub const TRIAL_FIELDS: &[(&str, &str)] = &[
     ),
 ];
 
-/// Algorithms a trial can run (issue 6 adds the baselines).
-pub const ALGORITHMS: &[&str] = &["mcp"];
+/// Algorithms a trial can run: MCP, the Table 2 baselines and MCP's Figure 2a ablations.
+pub fn algorithms() -> Vec<&'static str> {
+    mcp_learner::config::ALGORITHM_PRESETS
+        .iter()
+        .map(|p| p.0)
+        .collect()
+}
 
 /// One expanded trial.
 #[derive(Debug, Clone, PartialEq)]
@@ -137,11 +142,14 @@ pub fn learner_config(params: &BTreeMap<String, ParamValue>) -> Result<LearnerCo
         Some(ParamValue::Str(t)) => t.clone(),
         _ => return Err("no `task`".into()),
     };
-    let overrides: Vec<String> = params
+    let mut overrides: Vec<String> = params
         .iter()
         .filter(|(k, _)| !is_trial_field(k))
         .map(|(k, v)| format!("{k}={}", value_text(v)))
         .collect();
+    if let Some(ParamValue::Str(a)) = params.get("algorithm") {
+        overrides.extend(mcp_learner::config::algorithm_overrides(a).map_err(|e| e.to_string())?);
+    }
     LearnerConfig::for_task(&task)
         .0
         .apply(None, &overrides)
@@ -388,11 +396,11 @@ fn check_trial_fields(p: &BTreeMap<String, ParamValue>) -> Result<(), String> {
         None => return Err("`data` is not set".into()),
     }
     match p.get("algorithm") {
-        Some(ParamValue::Str(a)) if ALGORITHMS.contains(&a.as_str()) => {}
+        Some(ParamValue::Str(a)) if algorithms().contains(&a.as_str()) => {}
         other => {
             return Err(format!(
                 "`algorithm` = {other:?}: known algorithms are {}",
-                ALGORITHMS.join(", ")
+                algorithms().join(", ")
             ));
         }
     }
@@ -502,7 +510,7 @@ flip = 0.1
             ),
             (
                 format!("{base}[grid]\nalgorithm = [\"ppo\"]\n"),
-                "known algorithms are mcp",
+                "known algorithms are mcp, oracle, mr, ipl, pt, mcp-no-e1",
             ),
             (
                 format!("{base}[grid]\nflip = [0.7]\n"),
@@ -544,10 +552,15 @@ mod shipped {
             let p = e.unwrap().path();
             if p.extension().is_some_and(|x| x == "toml") {
                 let s = super::SweepSpec::load(&p).unwrap();
-                assert_eq!(s.trials.len(), 15, "{}", p.display());
+                let want = match s.id.as_str() {
+                    "table3-drawer-open" => 27, // 9 (λ1, λ2) points × 3 seeds
+                    "table2" => 60,             // 2 tasks × 2 counts × 5 algorithms × 3 seeds
+                    other => panic!("{other}: add its trial count here"),
+                };
+                assert_eq!(s.trials.len(), want, "{}", p.display());
                 n += 1;
             }
         }
-        assert!(n >= 2);
+        assert_eq!(n, 2);
     }
 }

@@ -466,6 +466,30 @@ impl Journal {
     /// Replays a journal. A last line cut short by a crash mid-write (no newline) is dropped
     /// and truncated away; any other bad line is an error.
     pub fn open(path: &Path) -> Result<(Self, SweepState)> {
+        let (state, good_len) = Self::replay(path)?;
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(path)
+            .map_err(|e| jerr(path, e.to_string()))?;
+        file.set_len(good_len)
+            .map_err(|e| jerr(path, e.to_string()))?;
+        Ok((
+            Self {
+                path: path.to_owned(),
+                file,
+            },
+            state,
+        ))
+    }
+
+    /// The state a journal holds, read without touching the file (a running coordinator
+    /// may be appending to it: a last line without its newline yet is left out).
+    pub fn read(path: &Path) -> Result<SweepState> {
+        Ok(Self::replay(path)?.0)
+    }
+
+    /// The state after the journal's whole lines, and the length of those lines.
+    fn replay(path: &Path) -> Result<(SweepState, u64)> {
         let f = File::open(path).map_err(|e| jerr(path, e.to_string()))?;
         let mut state: Option<SweepState> = None;
         let mut good_len = 0u64;
@@ -501,19 +525,7 @@ impl Journal {
             good_len += read as u64;
         }
         let state = state.ok_or_else(|| jerr(path, "empty journal"))?;
-        let file = std::fs::OpenOptions::new()
-            .append(true)
-            .open(path)
-            .map_err(|e| jerr(path, e.to_string()))?;
-        file.set_len(good_len)
-            .map_err(|e| jerr(path, e.to_string()))?;
-        Ok((
-            Self {
-                path: path.to_owned(),
-                file,
-            },
-            state,
-        ))
+        Ok((state, good_len))
     }
 
     /// Writes one event and waits until it is on disk.

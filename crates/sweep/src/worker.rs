@@ -312,6 +312,8 @@ fn run_trial(
     ])
     .arg("--prefs")
     .arg(&prefs)
+    .arg("--pretrained-cache")
+    .arg(cfg.dir.join("pretrained"))
     .arg("--run-dir")
     .arg(&run_dir)
     .args([
@@ -326,6 +328,9 @@ fn run_trial(
         cmd.arg("--resume"); // an earlier attempt of this trial ran here: continue it
     } else {
         cmd.args(["--seed", &t.seed.to_string()]);
+        if let Ok(alg) = param_str(lease, "algorithm") {
+            cmd.args(["--algorithm", &alg]);
+        }
         for (k, v) in &t.params {
             if k.contains('.') {
                 cmd.args(["--set", &format!("{k}={}", value_text(v))]);

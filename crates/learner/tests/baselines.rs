@@ -1,0 +1,270 @@
+//! The Table 2 baselines on a small known problem: Oracle-IQL, MR, IPL and PT must learn a
+//! policy that earns clearly more true reward than the behaviour that made the data, and an
+//! IQL run resumed from a checkpoint must end where an uninterrupted one does.
+#![allow(clippy::unwrap_used)]
+
+use mcp_dataset::{Dataset, Preferences};
+use mcp_learner::config::Algorithm;
+use mcp_learner::data::TrainData;
+use mcp_learner::device::{inference_device, training_device};
+use mcp_learner::iql::{Iql, objective};
+use mcp_learner::progress::Quiet;
+use mcp_learner::snapshot::{Actor, make_snapshot};
+use mcp_learner::{LearnerConfig, QObjective};
+use mcp_proto::keys::Id;
+use ndarray::{Array1, Array2};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const D: usize = 4;
+const A: usize = 2;
+const EP: usize = 40;
+
+/// s' = 0.9·s + 0.1·(a, −a), r(s, a) = w·a: the best action is w's sign pattern at full
+/// magnitude, whatever the state (1.4 per step).
+const W: [f32; A] = [0.8, -0.6];
+
+fn step(s: &[f32], a: &[f32]) -> Vec<f32> {
+    (0..D)
+        .map(|i| 0.9 * s[i] + 0.1 * if i < A { a[i] } else { -a[i - A] })
+        .collect()
+}
+
+fn reward(s: &[f32], a: &[f32]) -> f32 {
+    let _ = s;
+    a.iter().zip(W).map(|(a, w)| a * w).sum::<f32>()
+}
+
+/// Episodes of uniformly random actions (mean reward 0; every state sees every action, so
+/// the best action is in the data's support everywhere), with `pairs` preferences labelled
+/// by the true reward.
+fn synthetic(episodes: usize, pairs: usize, seed: u64) -> TrainData {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = episodes * EP;
+    let (mut obs, mut act, mut next, mut rew) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..episodes {
+        let mut s: Vec<f32> = (0..D).map(|_| rng.random_range(-1.0..1.0)).collect();
+        for _ in 0..EP {
+            let a: Vec<f32> = (0..A).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let s2 = step(&s, &a);
+            rew.push(reward(&s, &a));
+            obs.extend_from_slice(&s);
+            act.extend_from_slice(&a);
+            next.extend_from_slice(&s2);
+            s = s2;
+        }
+    }
+    let data = Dataset {
+        path: "synthetic".into(),
+        observations: Array2::from_shape_vec((n, D), obs).unwrap(),
+        actions: Array2::from_shape_vec((n, A), act).unwrap(),
+        rewards: Array1::from(rew.clone()),
+        next_observations: Array2::from_shape_vec((n, D), next).unwrap(),
+        terminals: vec![false; n],
+        timeouts: (0..n).map(|i| i % EP == EP - 1).collect(),
+        success: None,
+        episodes: (0..episodes).map(|e| e * EP..(e + 1) * EP).collect(),
+        episode_of: (0..n).map(|i| (i / EP) as u32).collect(),
+    };
+    let len = 10;
+    let start =
+        |rng: &mut ChaCha8Rng| rng.random_range(0..episodes) * EP + rng.random_range(0..=EP - len);
+    let (mut idx0, mut idx1, mut labels) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..pairs {
+        let (i, j) = (start(&mut rng), start(&mut rng));
+        let (r0, r1): (f32, f32) = (rew[i..i + len].iter().sum(), rew[j..j + len].iter().sum());
+        idx0.push(i);
+        idx1.push(j);
+        labels.push(if r1 > r0 + 0.5 {
+            1.0
+        } else if r0 > r1 + 0.5 {
+            0.0
+        } else {
+            0.5
+        });
+    }
+    let prefs = Preferences {
+        idx0,
+        idx1,
+        segment_len: len,
+        labels,
+    };
+    TrainData::new(&data, &prefs).unwrap()
+}
+
+fn config(algorithm: Algorithm, steps: u64) -> LearnerConfig {
+    let mut c = LearnerConfig {
+        algorithm,
+        ..LearnerConfig::default()
+    };
+    c.iql.steps = steps;
+    c.iql.hidden = vec![64, 64];
+    c.iql.batch = 128;
+    c.ipl.hidden = vec![64, 64];
+    c.ipl.subsample = 8;
+    c.reward.epochs = 30;
+    c.reward.batch = 128;
+    c.pt.embed = 32;
+    c.pt.heads = 2;
+    c.pt.epochs = 15;
+    c
+}
+
+fn train(cfg: &LearnerConfig, data: &TrainData) -> Iql {
+    let dev = training_device();
+    let (obj, _) = objective(cfg, data, &dev, &mut Quiet).unwrap();
+    let mut t = Iql::new(cfg.clone(), data.clone(), obj, dev).unwrap();
+    while t.step_count() < t.total_steps() {
+        let m = t.train_step().unwrap();
+        assert!(m.values.values().all(|v| v.is_finite()), "{m:?}");
+    }
+    t
+}
+
+/// Mean true reward per step of the deterministic policy over 30-step rollouts from fixed
+/// random starts, through a snapshot as evaluators see it.
+fn policy_reward(t: &Iql) -> f32 {
+    let snap = make_snapshot(
+        t.policy(),
+        &t.data().norm,
+        Id::new("t").unwrap(),
+        0,
+        true,
+        "iql",
+        "x",
+    )
+    .unwrap();
+    let actor = Actor::from_snapshot(&snap, &inference_device()).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(99);
+    let mut total = 0.0;
+    let (starts, steps) = (20, 30);
+    for _ in 0..starts {
+        let mut s: Vec<f32> = (0..D).map(|_| rng.random_range(-1.0..1.0)).collect();
+        for _ in 0..steps {
+            let a = actor.act(&s, true, &mut rng);
+            total += reward(&s, &a);
+            s = step(&s, &a);
+        }
+    }
+    total / (starts * steps) as f32
+}
+
+/// Trains `algorithm` on the random-action data; returns what its policy earns per step and
+/// what the behaviour earned.
+fn learned(algorithm: Algorithm, steps: u64) -> (f32, f32) {
+    let data = synthetic(60, 300, 1);
+    let behaviour = mean(&data.reward);
+    let got = policy_reward(&train(&config(algorithm, steps), &data));
+    eprintln!("{algorithm:?}: policy {got:.3} per step, behaviour {behaviour:.3}");
+    (got, behaviour)
+}
+
+/// The reward of IQL's ideal extracted policy on this data: rewards do not depend on the
+/// state, so Q − V = r̃(a) − const and the advantage-weighted fit of π's pre-tanh Gaussian
+/// has its mean at the exp(β·r̃)-weighted mean of atanh(a) over the data (r̃ min-max
+/// normalised). β = 3 on [0, 1] rewards tilts only mildly: ≈ 0.35 of the optimal 1.4.
+fn ideal_awr_reward(data: &TrainData, beta: f32) -> f32 {
+    let r = mcp_learner::iql::min_max(&data.reward).unwrap();
+    let w: Vec<f32> = r.iter().map(|x| (beta * x).exp()).collect();
+    let total: f32 = w.iter().sum();
+    let a: Vec<f32> = (0..A)
+        .map(|j| {
+            let u: f32 = (0..data.n)
+                .map(|i| w[i] * data.act[i * A + j].clamp(-0.9999, 0.9999).atanh())
+                .sum();
+            (u / total).tanh()
+        })
+        .collect();
+    reward(&[0.0; D], &a)
+}
+
+#[test]
+fn oracle_iql_reaches_its_ideal_advantage_weighted_policy() {
+    let data = synthetic(60, 300, 1);
+    let ideal = ideal_awr_reward(&data, 3.0);
+    let (got, behaviour) = learned(Algorithm::Oracle, 3000);
+    assert!(
+        got > 0.8 * ideal && got > behaviour + 0.25,
+        "Oracle-IQL earns {got:.3} per step; its ideal policy {ideal:.3}, behaviour {behaviour:.3}"
+    );
+}
+
+#[test]
+fn mr_learns_from_the_reward_ensemble() {
+    let (got, behaviour) = learned(Algorithm::Mr, 3000);
+    assert!(
+        got > behaviour + 0.25,
+        "MR earns {got:.3}, behaviour {behaviour:.3}"
+    );
+}
+
+#[test]
+fn ipl_learns_from_preferences_alone() {
+    let (got, behaviour) = learned(Algorithm::Ipl, 3000);
+    assert!(
+        got > behaviour + 0.25,
+        "IPL earns {got:.3}, behaviour {behaviour:.3}"
+    );
+}
+
+#[test]
+fn pt_predicts_held_out_preferences_and_its_policy_learns() {
+    let data = synthetic(60, 300, 1);
+    let cfg = config(Algorithm::Pt, 3000);
+    let (_, report) = objective(&cfg, &data, &training_device(), &mut Quiet).unwrap();
+    let acc = report
+        .as_ref()
+        .and_then(|r| r["holdout_accuracy"].as_f64())
+        .unwrap();
+    assert!(acc > 0.7, "PT holdout accuracy {acc}");
+    let (got, behaviour) = learned(Algorithm::Pt, 3000);
+    assert!(
+        got > behaviour + 0.25,
+        "PT earns {got:.3}, behaviour {behaviour:.3}"
+    );
+}
+
+fn mean(v: &[f32]) -> f32 {
+    v.iter().sum::<f32>() / v.len() as f32
+}
+
+#[test]
+fn a_resumed_iql_run_ends_with_the_weights_of_an_uninterrupted_one() {
+    let data = synthetic(20, 50, 2);
+    let cfg = config(Algorithm::Oracle, 60);
+    let whole = train(&cfg, &data);
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("checkpoint.bin");
+    let dev = training_device();
+    let (obj, _) = objective(&cfg, &data, &dev, &mut Quiet).unwrap();
+    let mut first = Iql::new(cfg.clone(), data.clone(), obj, dev.clone()).unwrap();
+    for _ in 0..25 {
+        first.train_step().unwrap();
+    }
+    first.save_checkpoint(&ckpt).unwrap();
+    drop(first);
+    let mut resumed = Iql::resume(cfg.clone(), data.clone(), dev, &ckpt).unwrap();
+    assert_eq!(resumed.step_count(), 25);
+    while resumed.step_count() < 60 {
+        resumed.train_step().unwrap();
+    }
+    let bytes = |t: &Iql| {
+        make_snapshot(
+            t.policy(),
+            &t.data().norm,
+            Id::new("t").unwrap(),
+            60,
+            true,
+            "oracle",
+            "x",
+        )
+        .unwrap()
+        .weights
+    };
+    assert_eq!(bytes(&whole), bytes(&resumed));
+    // Another config is refused with a clear error.
+    let mut other = cfg.clone();
+    other.iql.beta = 1.0;
+    let e = Iql::resume(other, data, training_device(), &ckpt).unwrap_err();
+    assert!(e.to_string().contains("different config"), "{e}");
+}
