@@ -118,7 +118,7 @@ fn logits(
 ) -> Tensor<1> {
     let p = pairs.len();
     let s = model.score(pair_tokens(data, pairs, device));
-    s.clone().slice([p..2 * p]) - s.slice([0..p])
+    s.clone().narrow(0, p, p) - s.narrow(0, 0, p)
 }
 
 /// Fraction of strictly labelled pairs whose preferred segment scores higher.

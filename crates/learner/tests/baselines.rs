@@ -10,7 +10,7 @@ use mcp_learner::device::{inference_device, training_device};
 use mcp_learner::iql::{Iql, objective};
 use mcp_learner::progress::Quiet;
 use mcp_learner::snapshot::{Actor, make_snapshot};
-use mcp_learner::{LearnerConfig, QObjective};
+use mcp_learner::LearnerConfig;
 use mcp_proto::keys::Id;
 use ndarray::{Array1, Array2};
 use rand::{Rng, SeedableRng};

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Runs one of the paper-table sweeps end to end on this machine and writes its results file:
+#   deploy/sweep-table.sh table3   # λ1/λ2 sensitivity on drawer-open → docs/results/sweep-table3.json
+#   deploy/sweep-table.sh table2   # Oracle/MR/IPL/PT/MCP on drawer-open and lever-pull → docs/results/table2.json
+# Makes the datasets it needs (200 episodes per task, seed 0, as deploy/main.sh does), then
+# deploy/launch.sh (router, coordinator, recorder, evaluator, worker; 2 trials at once with
+# 1 thread each, which gets more steps/s out of 2 cores than 1 trial with 2 threads), then
+# `mcp sweep report`. Safe to run again: a finished sweep only re-reports, an interrupted one
+# resumes. 25 evaluation episodes per snapshot (authors' protocol); extra arguments go to
+# launch.sh (e.g. --eval-episodes 50 overrides that).
+set -euo pipefail
+source "$(dirname "$0")/env.sh"
+cd "$MCP_ROOT"
+TABLE=${1:?usage: deploy/sweep-table.sh table2|table3 [launch.sh options]}
+shift
+case $TABLE in
+    table3) SPEC=deploy/sweeps/table3-drawer-open.toml; ID=table3-drawer-open; TASKS="drawer-open"
+            OUT=(--sensitivity-out docs/results/sweep-table3.json) ;;
+    table2) SPEC=deploy/sweeps/table2.toml; ID=table2; TASKS="drawer-open lever-pull"
+            OUT=(--comparison-out docs/results/table2.json) ;;
+    *) echo "unknown table $TABLE (table2 or table3)" >&2; exit 2 ;;
+esac
+"$MCP_ROOT/deploy/setup.sh"
+for task in $TASKS; do
+    if [ ! -f "data/$task/dataset.npz" ]; then
+        echo "==> generating data/$task (200 episodes, seed 0)"
+        "$MCP_BIN" gen-data --task "$task" --episodes 200 --seed 0 --out "data/$task/dataset.npz"
+    fi
+done
+RESUME=()
+[ -f "sweeps/$ID/journal.jsonl" ] && RESUME=(--resume)
+"$MCP_ROOT/deploy/launch.sh" "$SPEC" --workers 1 --concurrent 2 --evaluators 1 --eval-episodes 25 \
+    "${RESUME[@]}" "$@"
+"$MCP_BIN" sweep report --dir "sweeps/$ID" "${OUT[@]}" --command "deploy/sweep-table.sh $TABLE"

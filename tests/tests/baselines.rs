@@ -1,0 +1,144 @@
+//! The Table 2 baselines and the Figure 2a ablations through the `mcp` binary: each trains on
+//! real Meta-World data and writes snapshots that name it, a baseline killed mid-run resumes
+//! to the weights of an uninterrupted one, its snapshots evaluate in the simulator like
+//! MCP's, and an unknown algorithm is refused with the known names.
+#![allow(clippy::unwrap_used)]
+
+use mcp_integration::{mcp, run_ok, small_dataset};
+use mcp_proto::msg::PolicySnapshot;
+use std::path::Path;
+
+fn snapshot(run: &Path, step: u64) -> PolicySnapshot {
+    let bytes = std::fs::read(run.join("snapshots").join(format!("step-{step:09}.snap"))).unwrap();
+    mcp_proto::codec::decode::<PolicySnapshot>(&bytes).unwrap()
+}
+
+fn args(alg: &str, data: &str, prefs: &str, run: &Path) -> Vec<String> {
+    let mut v: Vec<String> = [
+        "train",
+        "--algorithm",
+        alg,
+        "--data",
+        data,
+        "--prefs",
+        prefs,
+        "--task",
+        "drawer-open",
+        "--run-dir",
+        &run.display().to_string(),
+        "--seed",
+        "1",
+        "--steps",
+        "40",
+        "--snapshot-every",
+        "20",
+        "--checkpoint-every",
+        "10",
+    ]
+    .map(String::from)
+    .to_vec();
+    for s in [
+        "reward.epochs=3",
+        "dynamics.max_epochs=1",
+        "pt.epochs=2",
+        "pt.embed=32",
+        "iql.batch=64",
+        "mcp.batch=64",
+        "mcp.e1_batch=32",
+        "mcp.model_update_period=5",
+    ] {
+        v.push("--set".into());
+        v.push(s.into());
+    }
+    v
+}
+
+fn run(v: &[String]) -> String {
+    run_ok(&v.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+#[test]
+fn every_baseline_trains_resumes_and_evaluates_through_the_cli() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (data, prefs) = small_dataset(dir);
+    for alg in ["oracle", "mr", "ipl", "pt"] {
+        let r = dir.join(alg);
+        let out = run(&args(alg, &data, &prefs, &r));
+        assert!(out.contains("done: 40 steps"), "{alg}: {out}");
+        for step in [0, 20, 40] {
+            assert_eq!(snapshot(&r, step).algorithm, alg);
+        }
+        let pre = std::fs::read_to_string(r.join("pretrain.json")).unwrap();
+        assert!(pre.contains(&format!("\"algorithm\": \"{alg}\"")), "{pre}");
+        let reward_model = matches!(alg, "mr" | "pt");
+        assert_eq!(
+            !pre.contains("\"reward_model\": null"),
+            reward_model,
+            "{pre}"
+        );
+    }
+
+    // Stopped at step 20 and resumed (the checkpoint holds the relabelled rewards): the same
+    // final weights as the uninterrupted run.
+    let cut = dir.join("mr-cut");
+    let mut a = args("mr", &data, &prefs, &cut);
+    a.extend(["--stop-after".into(), "20".into()]);
+    assert!(run(&a).contains("stopped after 20 steps"));
+    let resume: Vec<String> = vec![
+        "train".into(),
+        "--data".into(),
+        data.clone(),
+        "--prefs".into(),
+        prefs.clone(),
+        "--task".into(),
+        "drawer-open".into(),
+        "--run-dir".into(),
+        cut.display().to_string(),
+        "--snapshot-every".into(),
+        "20".into(),
+        "--resume".into(),
+    ];
+    let out = run(&resume);
+    assert!(
+        !out.contains("reward MLE"),
+        "the resumed run retrained: {out}"
+    );
+    assert_eq!(
+        snapshot(&cut, 40).weights,
+        snapshot(&dir.join("mr"), 40).weights
+    );
+
+    // A baseline's snapshots evaluate in Meta-World like MCP's.
+    let r = dir.join("oracle");
+    run_ok(&[
+        "eval",
+        "--run-dir",
+        &r.display().to_string(),
+        "--episodes",
+        "2",
+        "--seed",
+        "0",
+    ]);
+    let evals = std::fs::read_to_string(r.join("evals.jsonl")).unwrap();
+    assert_eq!(evals.lines().count(), 3, "{evals}");
+
+    // An ablation is MCP with its overrides; an unknown name is refused with the known ones.
+    let abl = dir.join("abl");
+    let mut a = args("mcp-no-relative", &data, &prefs, &abl);
+    a[14] = "5".into(); // --steps 5: the config is what this checks
+    run(&a);
+    let cfg = std::fs::read_to_string(abl.join("config.toml")).unwrap();
+    assert!(
+        cfg.contains("relative = false") && cfg.contains("algorithm = \"mcp\""),
+        "{cfg}"
+    );
+    let a = args("ppo", &data, &prefs, &dir.join("ppo"));
+    let o = mcp().args(&a).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("unknown algorithm `ppo`"),
+        "{err}"
+    );
+    assert!(err.contains("oracle, mr, ipl, pt, mcp-no-e1"), "{err}");
+}
