@@ -4,7 +4,7 @@
 //! MCP's, and an unknown algorithm is refused with the known names.
 #![allow(clippy::unwrap_used)]
 
-use mcp_integration::{mcp, run_ok, small_dataset};
+use mcp_integration::{fast_train_args, mcp, run_ok, small_dataset};
 use mcp_proto::msg::PolicySnapshot;
 use std::path::Path;
 
@@ -13,42 +13,12 @@ fn snapshot(run: &Path, step: u64) -> PolicySnapshot {
     mcp_proto::codec::decode::<PolicySnapshot>(&bytes).unwrap()
 }
 
-fn args(alg: &str, data: &str, prefs: &str, run: &Path) -> Vec<String> {
-    let mut v: Vec<String> = [
-        "train",
-        "--algorithm",
-        alg,
-        "--data",
-        data,
-        "--prefs",
-        prefs,
-        "--task",
-        "drawer-open",
-        "--run-dir",
-        &run.display().to_string(),
-        "--seed",
-        "1",
-        "--steps",
-        "40",
-        "--snapshot-every",
-        "20",
-        "--checkpoint-every",
-        "10",
-    ]
-    .map(String::from)
-    .to_vec();
-    for s in [
-        "reward.epochs=3",
-        "dynamics.max_epochs=1",
-        "pt.epochs=2",
-        "pt.embed=32",
-        "iql.batch=64",
-        "mcp.batch=64",
-        "mcp.e1_batch=32",
-        "mcp.model_update_period=5",
-    ] {
-        v.push("--set".into());
-        v.push(s.into());
+/// The fast config's arguments with `--algorithm alg` and small baseline budgets.
+fn args(alg: &str, data: &str, prefs: &str, run: &Path, steps: u64) -> Vec<String> {
+    let mut v = fast_train_args(data, prefs, &run.display().to_string(), steps);
+    v.extend(["--algorithm".into(), alg.into()]);
+    for s in ["pt.epochs=2", "pt.embed=32", "iql.batch=64"] {
+        v.extend(["--set".into(), s.into()]);
     }
     v
 }
@@ -64,7 +34,7 @@ fn every_baseline_trains_resumes_and_evaluates_through_the_cli() {
     let (data, prefs) = small_dataset(dir);
     for alg in ["oracle", "mr", "ipl", "pt"] {
         let r = dir.join(alg);
-        let out = run(&args(alg, &data, &prefs, &r));
+        let out = run(&args(alg, &data, &prefs, &r, 40));
         assert!(out.contains("done: 40 steps"), "{alg}: {out}");
         for step in [0, 20, 40] {
             assert_eq!(snapshot(&r, step).algorithm, alg);
@@ -82,7 +52,7 @@ fn every_baseline_trains_resumes_and_evaluates_through_the_cli() {
     // Stopped at step 20 and resumed (the checkpoint holds the relabelled rewards): the same
     // final weights as the uninterrupted run.
     let cut = dir.join("mr-cut");
-    let mut a = args("mr", &data, &prefs, &cut);
+    let mut a = args("mr", &data, &prefs, &cut, 40);
     a.extend(["--stop-after".into(), "20".into()]);
     assert!(run(&a).contains("stopped after 20 steps"));
     let resume: Vec<String> = vec![
@@ -99,10 +69,16 @@ fn every_baseline_trains_resumes_and_evaluates_through_the_cli() {
         "20".into(),
         "--resume".into(),
     ];
-    let out = run(&resume);
+    let o = mcp().args(&resume).output().unwrap();
+    let log = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success() && log.contains("resumed from"), "{log}");
     assert!(
-        !out.contains("reward MLE"),
-        "the resumed run retrained: {out}"
+        !log.contains("reward MLE done"),
+        "the resumed run retrained: {log}"
     );
     assert_eq!(
         snapshot(&cut, 40).weights,
@@ -125,15 +101,13 @@ fn every_baseline_trains_resumes_and_evaluates_through_the_cli() {
 
     // An ablation is MCP with its overrides; an unknown name is refused with the known ones.
     let abl = dir.join("abl");
-    let mut a = args("mcp-no-relative", &data, &prefs, &abl);
-    a[14] = "5".into(); // --steps 5: the config is what this checks
-    run(&a);
+    run(&args("mcp-no-relative", &data, &prefs, &abl, 5));
     let cfg = std::fs::read_to_string(abl.join("config.toml")).unwrap();
     assert!(
         cfg.contains("relative = false") && cfg.contains("algorithm = \"mcp\""),
         "{cfg}"
     );
-    let a = args("ppo", &data, &prefs, &dir.join("ppo"));
+    let a = args("ppo", &data, &prefs, &dir.join("ppo"), 5);
     let o = mcp().args(&a).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(

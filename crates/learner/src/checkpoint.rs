@@ -112,6 +112,29 @@ fn open<T: serde::de::DeserializeOwned>(
     Ok(file)
 }
 
+/// A checkpoint's config must be the run's, except the step counts (a run may be extended).
+fn same_config(saved: &str, cfg: &LearnerConfig, path: &Path) -> Result<()> {
+    let mut saved: LearnerConfig =
+        toml::from_str(saved).map_err(|e| ckpt_err(path, format!("config: {e}")))?;
+    saved.mcp.steps = cfg.mcp.steps;
+    saved.iql.steps = cfg.iql.steps;
+    if &saved != cfg {
+        return Err(ckpt_err(
+            path,
+            "it was written with a different config; resume with the run's own config",
+        ));
+    }
+    Ok(())
+}
+
+/// The random stream at the position a checkpoint recorded.
+fn restore_rng(seed: [u8; 32], stream: u64, word_pos: u128) -> ChaCha8Rng {
+    let mut rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(seed);
+    rng.set_stream(stream);
+    rng.set_word_pos(word_pos);
+    rng
+}
+
 fn read(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|source| LearnerError::Io {
         path: path.display().to_string(),
@@ -259,15 +282,7 @@ impl Mcp {
         let file: CheckpointFile = open(path, "checkpoint", &data, |f: &CheckpointFile| {
             (&f.magic, f.version, f.fingerprint)
         })?;
-        let mut saved: LearnerConfig =
-            toml::from_str(&file.config).map_err(|e| ckpt_err(path, format!("config: {e}")))?;
-        saved.mcp.steps = cfg.mcp.steps;
-        if saved != cfg {
-            return Err(ckpt_err(
-                path,
-                "it was written with a different config; resume with the run's own config",
-            ));
-        }
+        same_config(&file.config, &cfg, path)?;
         let mut mcp = Mcp::new(cfg, data, hat, device.clone())?;
         let inner = device.clone().inner();
         let models = Models {
@@ -300,10 +315,7 @@ impl Mcp {
                 ));
             }
         }
-        let mut rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(file.rng_seed);
-        rng.set_stream(file.rng_stream);
-        rng.set_word_pos(file.rng_word_pos);
-        mcp.rng = rng;
+        mcp.rng = restore_rng(file.rng_seed, file.rng_stream, file.rng_word_pos);
         mcp.step = file.step;
         Ok(mcp)
     }
@@ -369,15 +381,7 @@ impl crate::iql::Iql {
         let file: IqlCheckpointFile = open(path, "checkpoint", &data, |f: &IqlCheckpointFile| {
             (&f.magic, f.version, f.fingerprint)
         })?;
-        let mut saved: LearnerConfig =
-            toml::from_str(&file.config).map_err(|e| ckpt_err(path, format!("config: {e}")))?;
-        saved.iql.steps = cfg.iql.steps;
-        if saved != cfg {
-            return Err(ckpt_err(
-                path,
-                "it was written with a different config; resume with the run's own config",
-            ));
-        }
+        same_config(&file.config, &cfg, path)?;
         let objective = match file.rewards {
             Some(r) => crate::iql::QObjective::Rewards(r),
             None => crate::iql::QObjective::Preferences,
@@ -392,10 +396,7 @@ impl crate::iql::Iql {
         t.v_optim = load_optim(t.v_optim, &file.v_optim, path)?;
         t.pi_optim = load_optim(t.pi_optim, &file.pi_optim, path)?;
         t.step = file.step;
-        let mut rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(file.rng_seed);
-        rng.set_stream(file.rng_stream);
-        rng.set_word_pos(file.rng_word_pos);
-        t.rng = rng;
+        t.rng = restore_rng(file.rng_seed, file.rng_stream, file.rng_word_pos);
         Ok(t)
     }
 }

@@ -12,6 +12,7 @@ use crate::data::{TrainData, permutation};
 use crate::error::{Result, finite};
 use crate::nets::{scalar, tensor2, to_vec};
 use crate::progress::Progress;
+use crate::reward_mle::RewardReport;
 use burn::module::Module;
 use burn::nn::attention::generate_autoregressive_mask;
 use burn::nn::transformer::{
@@ -21,7 +22,6 @@ use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Int, Tensor, activation};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
 /// The transformer and its two heads.
@@ -82,17 +82,6 @@ impl PreferenceTransformer {
         let b = r.dims()[0];
         (r * w).sum_dim(1).reshape([b])
     }
-}
-
-/// How PT's reward model trained.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PtReport {
-    pub train_pairs: usize,
-    pub holdout_pairs: usize,
-    pub train_accuracy: f64,
-    pub holdout_accuracy: Option<f64>,
-    pub final_loss: f64,
-    pub seconds: f64,
 }
 
 /// `[2·P, L, sa_dim]` rows of pairs: first every σ⁰, then every σ¹.
@@ -158,7 +147,7 @@ pub fn train_pt(
     rng: &mut ChaCha8Rng,
     device: &Device,
     progress: &mut dyn Progress,
-) -> Result<(Vec<f32>, PtReport)> {
+) -> Result<(Vec<f32>, RewardReport)> {
     let t0 = Instant::now();
     device.seed(seed); // burn's initialisers and dropout draw from the backend's generator
     let l = data.segment_len;
@@ -200,7 +189,7 @@ pub fn train_pt(
     progress.finish("pt");
     let trained = model.valid();
     let inner = device.clone().inner();
-    let report = PtReport {
+    let report = RewardReport {
         train_pairs: train.len(),
         holdout_pairs: hold.len(),
         train_accuracy: accuracy(&trained, data, train, &inner),

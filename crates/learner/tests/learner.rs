@@ -1,7 +1,8 @@
 //! Behaviour of each step of Algorithm 2 on small synthetic problems with known answers.
 #![allow(clippy::unwrap_used)]
 
-use mcp_dataset::{Dataset, Preferences};
+mod common;
+
 use mcp_learner::checkpoint::{load_pretrained, save_pretrained};
 use mcp_learner::data::TrainData;
 use mcp_learner::device::{inference_device, training_device};
@@ -11,7 +12,6 @@ use mcp_learner::reward_mle::reward_mle;
 use mcp_learner::snapshot::{Actor, make_snapshot};
 use mcp_learner::{LearnerConfig, LearnerError, Mcp, pretrain};
 use mcp_proto::keys::Id;
-use ndarray::{Array1, Array2};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -58,7 +58,6 @@ impl World {
 fn synthetic(episodes: usize, pairs: usize, seed: u64) -> (TrainData, World) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let world = World::new(&mut rng);
-    let n = episodes * EP;
     let (mut obs, mut act, mut next, mut rew) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for _ in 0..episodes {
         let mut s: Vec<f32> = (0..D).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -76,42 +75,8 @@ fn synthetic(episodes: usize, pairs: usize, seed: u64) -> (TrainData, World) {
             s = s2;
         }
     }
-    let timeouts: Vec<bool> = (0..n).map(|i| i % EP == EP - 1).collect();
-    let data = Dataset {
-        path: "synthetic".into(),
-        observations: Array2::from_shape_vec((n, D), obs).unwrap(),
-        actions: Array2::from_shape_vec((n, A), act).unwrap(),
-        rewards: Array1::from(rew.clone()),
-        next_observations: Array2::from_shape_vec((n, D), next).unwrap(),
-        terminals: vec![false; n],
-        timeouts,
-        success: None,
-        episodes: (0..episodes).map(|e| e * EP..(e + 1) * EP).collect(),
-        episode_of: (0..n).map(|i| (i / EP) as u32).collect(),
-    };
-    let len = 10;
-    let start =
-        |rng: &mut ChaCha8Rng| rng.random_range(0..episodes) * EP + rng.random_range(0..=EP - len);
-    let (mut idx0, mut idx1, mut labels) = (Vec::new(), Vec::new(), Vec::new());
-    for _ in 0..pairs {
-        let (i, j) = (start(&mut rng), start(&mut rng));
-        let (r0, r1): (f32, f32) = (rew[i..i + len].iter().sum(), rew[j..j + len].iter().sum());
-        idx0.push(i);
-        idx1.push(j);
-        labels.push(if r1 > r0 + 0.5 {
-            1.0
-        } else if r0 > r1 + 0.5 {
-            0.0
-        } else {
-            0.5
-        });
-    }
-    let prefs = Preferences {
-        idx0,
-        idx1,
-        segment_len: len,
-        labels,
-    };
+    let data = common::dataset(obs, act, next, rew.clone(), D, A, episodes, EP);
+    let prefs = common::preferences(&rew, episodes, EP, pairs, &mut rng);
     (TrainData::new(&data, &prefs).unwrap(), world)
 }
 

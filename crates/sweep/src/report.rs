@@ -236,23 +236,35 @@ pub fn sensitivity_json(results: &[ConfigResult], varying: &[String]) -> serde_j
             num(a).total_cmp(&num(b))
         });
         for c in configs {
-            let (mean, std) = c
-                .mean_std()
-                .map_or((None, None), |(m, s)| (Some(m), Some(s)));
-            entries.push(json!({
-                "task": text(&c.params, "task"),
-                "param": field,
-                "value": c.params.get(&field).map(param_json),
-                "mean": mean,
-                "std": std,
-                "seeds": c.scores.iter().map(|s| s.0).collect::<Vec<_>>(),
-                "scores": c.scores.iter().map(|s| s.1).collect::<Vec<_>>(),
-                "failed": c.failed,
-                "unfinished": c.unfinished,
-            }));
+            let mut e = scores_entry(c);
+            e.insert("task".into(), json!(text(&c.params, "task")));
+            e.insert("param".into(), json!(field));
+            e.insert("value".into(), json!(c.params.get(&field).map(param_json)));
+            entries.push(serde_json::Value::Object(e));
         }
     }
     json!({ "fixed": fixed_params(results), "entries": entries })
+}
+
+/// A configuration's mean, std, seeds, scores and failed / unfinished counts.
+fn scores_entry(c: &ConfigResult) -> serde_json::Map<String, serde_json::Value> {
+    let (mean, std) = c
+        .mean_std()
+        .map_or((None, None), |(m, s)| (Some(m), Some(s)));
+    let mut e = serde_json::Map::new();
+    e.insert("mean".into(), json!(mean));
+    e.insert("std".into(), json!(std));
+    e.insert(
+        "seeds".into(),
+        json!(c.scores.iter().map(|s| s.0).collect::<Vec<_>>()),
+    );
+    e.insert(
+        "scores".into(),
+        json!(c.scores.iter().map(|s| s.1).collect::<Vec<_>>()),
+    );
+    e.insert("failed".into(), json!(c.failed));
+    e.insert("unfinished".into(), json!(c.unfinished));
+    e
 }
 
 fn param_json(v: &ParamValue) -> serde_json::Value {
@@ -317,25 +329,10 @@ pub fn comparison_json(results: &[ConfigResult], varying: &[String]) -> serde_js
     let entries: Vec<serde_json::Value> = results
         .iter()
         .map(|c| {
-            let (mean, std) = c
-                .mean_std()
-                .map_or((None, None), |(m, s)| (Some(m), Some(s)));
-            let mut e = serde_json::Map::new();
+            let mut e = scores_entry(c);
             for f in varying.iter().filter(|f| *f != "data") {
                 e.insert(f.clone(), c.params.get(f).map_or(json!(null), param_json));
             }
-            e.insert("mean".into(), json!(mean));
-            e.insert("std".into(), json!(std));
-            e.insert(
-                "seeds".into(),
-                json!(c.scores.iter().map(|s| s.0).collect::<Vec<_>>()),
-            );
-            e.insert(
-                "scores".into(),
-                json!(c.scores.iter().map(|s| s.1).collect::<Vec<_>>()),
-            );
-            e.insert("failed".into(), json!(c.failed));
-            e.insert("unfinished".into(), json!(c.unfinished));
             serde_json::Value::Object(e)
         })
         .collect();
