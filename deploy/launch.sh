@@ -60,8 +60,10 @@ for i in $(seq "$WORKERS"); do
 done
 # Healthy: the coordinator has opened its journal, and every node is still running.
 for _ in $(seq 100); do grep -q "journal" "$NODES/coordinator.log" 2>/dev/null && break; sleep 0.1; done
+# A resumed sweep with nothing left to run ends at once: its nodes exiting is no failure.
+nothing_to_do() { grep -q ", 0 leased, 0 pending)" "$NODES/coordinator.log" 2>/dev/null; }
 for f in "$NODES"/*.pid; do
-    if ! kill -0 "$(cat "$f")" 2>/dev/null; then
+    if ! kill -0 "$(cat "$f")" 2>/dev/null && ! nothing_to_do; then
         echo "error: $(basename "$f" .pid) did not start; its log:" >&2
         tail -n 20 "${f%.pid}.log" >&2
         exit 1
