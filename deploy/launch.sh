@@ -26,7 +26,9 @@ while [ $# -gt 0 ]; do
 done
 "$MCP_ROOT/deploy/setup.sh" >/dev/null
 unset RUST_BACKTRACE
-ID=$("$MCP_BIN" sweep plan "$SPEC" | head -1 | sed -E 's/^sweep ([^:]+):.*/\1/')
+# sed reads the whole plan (`head -1` would close the pipe under a long plan).
+ID=$("$MCP_BIN" sweep plan "$SPEC" | sed -n -E '1s/^sweep ([^:]+):.*/\1/p')
+[ -n "$ID" ] || { echo "error: could not read the sweep id from $SPEC" >&2; exit 1; }
 DIR=sweeps/$ID
 NODES=$DIR/nodes
 mkdir -p "$NODES"
