@@ -128,7 +128,7 @@ fn learned(algorithm: Algorithm, steps: u64) -> (f32, f32) {
 /// The reward of IQL's ideal extracted policy on this data: rewards do not depend on the
 /// state, so Q − V = r̃(a) − const and the advantage-weighted fit of π's pre-tanh Gaussian
 /// has its mean at the exp(β·r̃)-weighted mean of atanh(a) over the data (r̃ min-max
-/// normalised). β = 3 on [0, 1] rewards tilts only mildly: ≈ 0.35 of the optimal 1.4.
+/// normalised). β = 3 on [0, 1] rewards tilts only mildly: part of the optimal 1.4.
 fn ideal_awr_reward(data: &TrainData, beta: f32) -> f32 {
     let r = mcp_learner::iql::min_max(&data.reward).unwrap();
     let w: Vec<f32> = r.iter().map(|x| (beta * x).exp()).collect();
