@@ -34,14 +34,7 @@ struct PretrainedFile {
 
 #[derive(Serialize, Deserialize)]
 struct CheckpointFile {
-    magic: String,
-    version: u32,
-    fingerprint: u64,
-    config: String,
-    step: u64,
-    rng_seed: [u8; 32],
-    rng_stream: u64,
-    rng_word_pos: u128,
+    loop_state: LoopState,
     models: Vec<u8>,
     model_optim: Vec<u8>,
     policy: Vec<u8>,
@@ -127,12 +120,45 @@ fn same_config(saved: &str, cfg: &LearnerConfig, path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// The random stream at the position a checkpoint recorded.
-fn restore_rng(seed: [u8; 32], stream: u64, word_pos: u128) -> ChaCha8Rng {
-    let mut rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(seed);
-    rng.set_stream(stream);
-    rng.set_word_pos(word_pos);
-    rng
+/// What every checkpoint starts with: the file header, the run's config, and where the loop
+/// and its random stream stand. (Serialised field by field, as the flat layout it replaced.)
+#[derive(Serialize, Deserialize)]
+struct LoopState {
+    magic: String,
+    version: u32,
+    fingerprint: u64,
+    config: String,
+    step: u64,
+    rng_seed: [u8; 32],
+    rng_stream: u64,
+    rng_word_pos: u128,
+}
+
+impl LoopState {
+    fn new(cfg: &LearnerConfig, fingerprint: u64, step: u64, rng: &ChaCha8Rng) -> Self {
+        Self {
+            magic: MAGIC.into(),
+            version: CKPT_VERSION,
+            fingerprint,
+            config: cfg.to_toml(),
+            step,
+            rng_seed: rng.get_seed(),
+            rng_stream: rng.get_stream(),
+            rng_word_pos: rng.get_word_pos(),
+        }
+    }
+
+    fn header(&self) -> (&String, u32, u64) {
+        (&self.magic, self.version, self.fingerprint)
+    }
+
+    /// The random stream at the recorded position.
+    fn rng(&self) -> ChaCha8Rng {
+        let mut rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(self.rng_seed);
+        rng.set_stream(self.rng_stream);
+        rng.set_word_pos(self.rng_word_pos);
+        rng
+    }
 }
 
 fn read(path: &Path) -> Result<Vec<u8>> {
@@ -251,14 +277,7 @@ impl Mcp {
             None => None,
         };
         let file = CheckpointFile {
-            magic: MAGIC.into(),
-            version: CKPT_VERSION,
-            fingerprint: self.data.fingerprint,
-            config: self.cfg.to_toml(),
-            step: self.step,
-            rng_seed: self.rng.get_seed(),
-            rng_stream: self.rng.get_stream(),
-            rng_word_pos: self.rng.get_word_pos(),
+            loop_state: LoopState::new(&self.cfg, self.data.fingerprint, self.step, &self.rng),
             models: module_bytes(&self.models)?,
             model_optim: optim_bytes(&self.model_optim)?,
             policy: module_bytes(&self.policy)?,
@@ -280,9 +299,9 @@ impl Mcp {
         path: &Path,
     ) -> Result<Self> {
         let file: CheckpointFile = open(path, "checkpoint", &data, |f: &CheckpointFile| {
-            (&f.magic, f.version, f.fingerprint)
+            f.loop_state.header()
         })?;
-        same_config(&file.config, &cfg, path)?;
+        same_config(&file.loop_state.config, &cfg, path)?;
         let mut mcp = Mcp::new(cfg, data, hat, device.clone())?;
         let inner = device.clone().inner();
         let models = Models {
@@ -315,22 +334,15 @@ impl Mcp {
                 ));
             }
         }
-        mcp.rng = restore_rng(file.rng_seed, file.rng_stream, file.rng_word_pos);
-        mcp.step = file.step;
+        mcp.rng = file.loop_state.rng();
+        mcp.step = file.loop_state.step;
         Ok(mcp)
     }
 }
 
 #[derive(Serialize, Deserialize)]
 struct IqlCheckpointFile {
-    magic: String,
-    version: u32,
-    fingerprint: u64,
-    config: String,
-    step: u64,
-    rng_seed: [u8; 32],
-    rng_stream: u64,
-    rng_word_pos: u128,
+    loop_state: LoopState,
     q: Vec<u8>,
     q_target: Vec<u8>,
     v: Vec<u8>,
@@ -347,14 +359,7 @@ impl crate::iql::Iql {
     /// Write the loop state atomically, with the rewards it trains on.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
         let file = IqlCheckpointFile {
-            magic: MAGIC.into(),
-            version: CKPT_VERSION,
-            fingerprint: self.data.fingerprint,
-            config: self.cfg.to_toml(),
-            step: self.step,
-            rng_seed: self.rng.get_seed(),
-            rng_stream: self.rng.get_stream(),
-            rng_word_pos: self.rng.get_word_pos(),
+            loop_state: LoopState::new(&self.cfg, self.data.fingerprint, self.step, &self.rng),
             q: module_bytes(&self.q)?,
             q_target: module_bytes(&self.q_target)?,
             v: module_bytes(&self.v)?,
@@ -379,9 +384,9 @@ impl crate::iql::Iql {
         path: &Path,
     ) -> Result<Self> {
         let file: IqlCheckpointFile = open(path, "checkpoint", &data, |f: &IqlCheckpointFile| {
-            (&f.magic, f.version, f.fingerprint)
+            f.loop_state.header()
         })?;
-        same_config(&file.config, &cfg, path)?;
+        same_config(&file.loop_state.config, &cfg, path)?;
         let objective = match file.rewards {
             Some(r) => crate::iql::QObjective::Rewards(r),
             None => crate::iql::QObjective::Preferences,
@@ -395,8 +400,8 @@ impl crate::iql::Iql {
         t.q_optim = load_optim(t.q_optim, &file.q_optim, path)?;
         t.v_optim = load_optim(t.v_optim, &file.v_optim, path)?;
         t.pi_optim = load_optim(t.pi_optim, &file.pi_optim, path)?;
-        t.step = file.step;
-        t.rng = restore_rng(file.rng_seed, file.rng_stream, file.rng_word_pos);
+        t.step = file.loop_state.step;
+        t.rng = file.loop_state.rng();
         Ok(t)
     }
 }

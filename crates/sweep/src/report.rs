@@ -422,6 +422,17 @@ task = "lever-pull"
             "t.toml",
         )
         .unwrap();
+        let last = spec.trials.len() - 1;
+        // Score grows with the trial index (λ1 = 10 on lever-pull is best); the last fails.
+        run_all(&spec, |i| (i < last).then(|| (i as f64 / 20.0, vec![])))
+    }
+
+    /// Leases every trial of `spec` in order and ends trial i as `outcome(i)`: done with
+    /// (score, curve), or failed when `None`.
+    fn run_all(
+        spec: &SweepSpec,
+        outcome: impl Fn(usize) -> Option<(f64, Vec<(u64, f64)>)>,
+    ) -> SweepState {
         let created = Event::Created {
             sweep: spec.id.clone(),
             trials: spec.trials.iter().map(|t| t.to_spec(&spec.id)).collect(),
@@ -430,28 +441,25 @@ task = "lever-pull"
         };
         let mut s = SweepState::from_created(&created).unwrap();
         let w = Id::new("w").unwrap();
-        let ids: Vec<Id> = s.order.clone();
-        for (i, tid) in ids.iter().enumerate() {
+        for (i, tid) in s.order.clone().iter().enumerate() {
             let l = s.lease(&w, 0).unwrap();
             s.apply(&l).unwrap();
             let Event::Leased { lease_id, .. } = l else {
                 panic!()
             };
-            let ev = if i == ids.len() - 1 {
-                Event::Failed {
-                    trial: tid.clone(),
-                    lease_id,
-                    reason: "x".into(),
-                }
-            } else {
-                // Score grows with the trial index: lambda1 = 10 on lever-pull is best.
-                Event::Done {
+            let ev = match outcome(i) {
+                Some((score, curve)) => Event::Done {
                     trial: tid.clone(),
                     lease_id,
                     worker: w.clone(),
-                    score: i as f64 / 20.0,
-                    curve: vec![],
-                }
+                    score,
+                    curve,
+                },
+                None => Event::Failed {
+                    trial: tid.clone(),
+                    lease_id,
+                    reason: "x".into(),
+                },
             };
             s.apply(&ev).unwrap();
         }
@@ -533,29 +541,10 @@ data = "d.npz"
             "t3.toml",
         )
         .unwrap();
-        let created = Event::Created {
-            sweep: spec.id.clone(),
-            trials: spec.trials.iter().map(|t| t.to_spec(&spec.id)).collect(),
-            max_attempts: 1,
-            lease_ms: 1000,
-        };
-        let mut s = SweepState::from_created(&created).unwrap();
-        let w = Id::new("w").unwrap();
-        for (i, tid) in s.order.clone().iter().enumerate() {
-            let l = s.lease(&w, 0).unwrap();
-            s.apply(&l).unwrap();
-            let Event::Leased { lease_id, .. } = l else {
-                panic!()
-            };
-            let ev = Event::Done {
-                trial: tid.clone(),
-                lease_id,
-                worker: w.clone(),
-                score: 0.1 * (i + 1) as f64,
-                curve: vec![(0, 0.0), (10, 0.1 * (i + 1) as f64)],
-            };
-            s.apply(&ev).unwrap();
-        }
+        let s = run_all(&spec, |i| {
+            let score = 0.1 * (i + 1) as f64;
+            Some((score, vec![(0, 0.0), (10, score)]))
+        });
         let r = per_config(&s);
         let rows = sensitivity(&r, &spec.varying);
         assert_eq!(rows.len(), 2);
