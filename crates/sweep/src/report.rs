@@ -290,13 +290,16 @@ pub fn fixed_params(results: &[ConfigResult]) -> BTreeMap<String, serde_json::Va
 }
 
 /// The label of a configuration's row in a comparison: the values of the varying fields
-/// other than `col` and `data` (a task's dataset is coupled to it), e.g. `drawer-open-500`.
+/// other than `col` and `data` (a task's dataset is coupled to it), the task first, e.g.
+/// `drawer-open-500`.
 fn row_label(c: &ConfigResult, varying: &[String], col: &str) -> String {
-    let parts: Vec<String> = varying
+    // The task first, as the paper writes its rows (`drawer-open-500`).
+    let mut fields: Vec<&String> = varying
         .iter()
         .filter(|f| *f != col && *f != "data")
-        .map(|f| text(&c.params, f))
         .collect();
+    fields.sort_by_key(|f| *f != "task");
+    let parts: Vec<String> = fields.iter().map(|f| text(&c.params, f)).collect();
     if parts.is_empty() {
         "all".into()
     } else {
@@ -596,6 +599,18 @@ data = "d.npz"
     fn comparison_puts_each_setting_on_a_row_and_the_compared_field_in_columns() {
         let r = per_config(&finished_state());
         let varying = vec!["mcp.lambda1".to_string(), "data".into(), "task".into()];
+        // With a second row field the task leads the label.
+        let mut r2 = r.clone();
+        for c in &mut r2 {
+            c.params.insert("preferences".into(), ParamValue::Int(500));
+        }
+        let v2 = vec![
+            "preferences".to_string(),
+            "mcp.lambda1".into(),
+            "task".into(),
+        ];
+        let md2 = comparison_markdown(&r2, &v2, "mcp.lambda1").unwrap();
+        assert!(md2.contains("| drawer-open-500 |"), "{md2}");
         let md = comparison_markdown(&r, &varying, "mcp.lambda1").unwrap();
         let lines: Vec<&str> = md.lines().collect();
         assert_eq!(lines[0], "| setting \\ mcp.lambda1 | 0.1 | 1.0 | 10.0 |");
