@@ -361,18 +361,18 @@ impl Iql {
         self.q.forward(sa.unsqueeze_dim(0)).reshape([2, b])
     }
 
-    /// γ(1 − d)V(s') on the inference device, `[B]`.
-    fn next_value(&self, s2: Tensor<2>, not_done: Tensor<1>) -> Tensor<1> {
-        let b = s2.dims()[0];
-        let v = self.v.valid().forward(s2.unsqueeze_dim(0)).reshape([b]);
-        v.mul_scalar(self.cfg.iql.gamma) * not_done
+    /// γ(1 − d)V(s') of a batch on the inference device, `[B]`.
+    fn next_value(&self, batch: &Batch) -> Tensor<1> {
+        let b = batch.len;
+        let s2 = batch.s2.clone().inner().unsqueeze_dim(0);
+        let v = self.v.valid().forward(s2).reshape([b]);
+        v.mul_scalar(self.cfg.iql.gamma) * batch.not_done.clone()
     }
 
     /// y = r + γ(1 − d)V(s').
     fn td_target(&self, batch: &Batch, r: &[f32]) -> Tensor<1> {
         let inner = self.device.clone().inner();
-        let r = Tensor::<1>::from_floats(r, &inner);
-        r + self.next_value(batch.s2.clone().inner(), batch.not_done.clone())
+        Tensor::<1>::from_floats(r, &inner) + self.next_value(batch)
     }
 
     /// IPL: −E[y log σ(Σr_Q(σ¹) − Σr_Q(σ⁰)) + (1 − y) log σ(Σr_Q(σ⁰) − Σr_Q(σ¹))]
@@ -388,20 +388,20 @@ impl Iql {
             rows1.extend((0..w).map(|t| self.data.pref_idx1[p] + off + t));
             labels.push(self.data.pref_labels[p]);
         }
-        let n = pairs.len();
-        let implied = |this: &Self, rows: &[usize]| -> Tensor<2> {
-            let seg = Batch::gather(&this.data, rows, &this.device);
-            let q = this.q_values(seg.sa.clone());
-            let nv = this.next_value(seg.s2.inner(), seg.not_done);
-            q - Tensor::from_inner(nv.unsqueeze_dim(0)) // [2, rows]
-        };
-        let r0 = implied(self, &rows0);
-        let r1 = implied(self, &rows1);
-        let rb = {
-            let q = self.q_values(batch.sa.clone());
-            let nv = self.next_value(batch.s2.clone().inner(), batch.not_done.clone());
-            q - Tensor::from_inner(nv.unsqueeze_dim(0))
-        };
+        let (n, m) = (pairs.len(), pairs.len() * w);
+        // r_Q of both windows and the batch in one pass: `[2, 2m + B]`.
+        let rows: Vec<usize> = rows0
+            .iter()
+            .chain(&rows1)
+            .chain(&batch.idx)
+            .copied()
+            .collect();
+        let all = Batch::gather(&self.data, &rows, &self.device);
+        let r_q = self.q_values(all.sa.clone())
+            - Tensor::from_inner(self.next_value(&all).unsqueeze_dim(0));
+        let r0 = r_q.clone().narrow(1, 0, m);
+        let r1 = r_q.clone().narrow(1, m, m);
+        let rb = r_q.narrow(1, 2 * m, batch.len);
         let logit = (r1.clone().reshape([2, n, w]).sum_dim(2)
             - r0.clone().reshape([2, n, w]).sum_dim(2))
         .reshape([2, n]);
