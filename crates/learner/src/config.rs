@@ -46,8 +46,6 @@ pub enum Algorithm {
 }
 
 impl Algorithm {
-    pub const ALL: [Algorithm; 5] = [Self::Mcp, Self::Oracle, Self::Mr, Self::Ipl, Self::Pt];
-
     /// The name used in configs, sweep files, snapshots and results (`"mcp"`, `"oracle"`, …).
     pub fn name(self) -> &'static str {
         match self {
@@ -57,10 +55,6 @@ impl Algorithm {
             Self::Ipl => "ipl",
             Self::Pt => "pt",
         }
-    }
-
-    pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|a| a.name() == name)
     }
 
     /// Gradient steps of a run with this config.
