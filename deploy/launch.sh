@@ -3,7 +3,7 @@
 # recorder, M evaluator nodes and K workers as background processes. Each one's log and pid
 # go under sweeps/<id>/nodes/. The script waits until they are up, prints where to watch,
 # and stops them all when the sweep finishes, on Ctrl-C, or with `deploy/stop.sh sweeps/<id>`.
-#   deploy/launch.sh deploy/sweeps/table3-lambda1-drawer-open.toml [--workers 1] [--evaluators 1]
+#   deploy/launch.sh deploy/sweeps/table3-drawer-open.toml [--workers 1] [--evaluators 1]
 #                    [--concurrent 1] [--eval-episodes 100] [--port 7447] [--resume]
 # Multi-host: run `mcp router --listen tcp/0.0.0.0:7447` and this script's coordinator on one
 # host, then `mcp worker --router tcp/HOST:7447 --sweep <id>` and `mcp evaluator --router

@@ -5,7 +5,8 @@
 # Makes the datasets it needs (200 episodes per task, seed 0, as deploy/main.sh does), then
 # deploy/launch.sh (router, coordinator, recorder, evaluator, worker; 2 trials at once with
 # 1 thread each, which gets more steps/s out of 2 cores than 1 trial with 2 threads), then
-# `mcp sweep report`. Safe to run again: a finished sweep only re-reports, an interrupted one
+# `mcp sweep report` and the per-row curve figures in docs/figures/. Safe to run again: a
+# finished sweep only re-reports, an interrupted one
 # resumes. 25 evaluation episodes per snapshot (authors' protocol); extra arguments go to
 # launch.sh (e.g. --eval-episodes 50 overrides that).
 set -euo pipefail
@@ -32,3 +33,12 @@ RESUME=()
 "$MCP_ROOT/deploy/launch.sh" "$SPEC" --workers 1 --concurrent 2 --evaluators 1 --eval-episodes 25 \
     "${RESUME[@]}" "$@"
 "$MCP_BIN" sweep report --dir "sweeps/$ID" "${OUT[@]}" --command "deploy/sweep-table.sh $TABLE"
+# The per-row mean curves go next to the results: docs/figures/table2-drawer-open-500.png,
+# docs/figures/table3-lambda1.png, …
+mkdir -p docs/figures
+for f in "sweeps/$ID"/curves-*.png; do
+    [ -e "$f" ] || continue
+    name=${f##*/curves-}
+    cp "$f" "docs/figures/$TABLE-${name#mcp.}"
+done
+echo "==> figures in docs/figures/$TABLE-*.png"

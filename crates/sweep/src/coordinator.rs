@@ -20,8 +20,8 @@ use zenoh::query::Query;
 use mcp_recorder::plot::{Series, learning_curves};
 
 use crate::report::{
-    ConfigResult, comparison_markdown, per_config, pivot_markdown, results_json, sensitivity,
-    sensitivity_markdown, trials_csv,
+    ConfigResult, comparison_markdown, comparison_rows, per_config, pivot_markdown, results_json,
+    sensitivity, sensitivity_markdown, trials_csv,
 };
 use crate::spec::{SweepSpec, value_text};
 use crate::state::{Event, Journal, SweepState};
@@ -383,31 +383,50 @@ pub fn write_results(dir: &Path, state: &SweepState, varying: &[String]) -> Resu
         "results.json",
         serde_json::to_string_pretty(&results_json(&results)).unwrap_or_default(),
     )?;
-    let label = |c: &ConfigResult| {
-        let l: Vec<String> = varying
+    // A series is labelled by the varying fields it is told apart by (`data` is coupled
+    // to `task`, so it says nothing more).
+    let label = |c: &ConfigResult, fields: &[String]| {
+        let l: Vec<String> = fields
             .iter()
+            .filter(|f| *f != "data")
             .filter_map(|f| c.params.get(f).map(|v| format!("{f}={}", value_text(v))))
             .collect();
         format!("{} ({} seeds)", l.join(" "), c.curves.len())
     };
-    let plot = |name: &str, configs: &[&ConfigResult]| {
+    let plot = |name: &str, title: &str, configs: &[&ConfigResult], fields: &[String]| {
         let series: Vec<Series> = configs
             .iter()
             .filter(|c| !c.curves.is_empty())
             .map(|c| Series {
-                label: label(c),
+                label: label(c, fields),
                 points: c.mean_curve(),
             })
             .collect();
-        let title = format!("{}: mean success over seeds", state.sweep);
+        let title = format!("{}{title}: mean success over seeds", state.sweep);
         if let Err(e) = learning_curves(&dir.join(name), &title, &series) {
             tracing::warn!("plotting {name}: {e}");
         }
     };
-    plot("curves.png", &results.iter().collect::<Vec<_>>());
-    if non_task >= 2 && !compares_algorithms {
+    plot(
+        "curves.png",
+        "",
+        &results.iter().collect::<Vec<_>>(),
+        varying,
+    );
+    if compares_algorithms {
+        // One panel per Table 2 row, one curve per algorithm.
+        let col = ["algorithm".to_string()];
+        for (row, configs) in comparison_rows(&results, varying, "algorithm") {
+            plot(
+                &format!("curves-{row}.png"),
+                &format!(" {row}"),
+                &configs,
+                &col,
+            );
+        }
+    } else if non_task >= 2 {
         for (field, configs) in sensitivity(&results, varying) {
-            plot(&format!("curves-{field}.png"), &configs);
+            plot(&format!("curves-{field}.png"), "", &configs, varying);
         }
     }
     println!("{md}results in {}", dir.display());

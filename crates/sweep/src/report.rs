@@ -342,6 +342,28 @@ pub fn comparison_json(results: &[ConfigResult], varying: &[String]) -> serde_js
     json!({ "fixed": fixed_params(results), "entries": entries })
 }
 
+/// The configurations of each row of [`comparison_markdown`], rows in first-seen order:
+/// one learning-curve panel per setting (`drawer-open-500`), one series per `col` value.
+pub fn comparison_rows<'a>(
+    results: &'a [ConfigResult],
+    varying: &[String],
+    col: &str,
+) -> Vec<(String, Vec<&'a ConfigResult>)> {
+    let labels: Vec<String> = results.iter().map(|c| row_label(c, varying, col)).collect();
+    ordered(labels.iter().cloned())
+        .into_iter()
+        .map(|row| {
+            let configs = results
+                .iter()
+                .zip(&labels)
+                .filter(|(_, l)| **l == row)
+                .map(|(c, _)| c)
+                .collect();
+            (row, configs)
+        })
+        .collect()
+}
+
 /// Values in first-seen order, without repeats.
 fn ordered(values: impl Iterator<Item = String>) -> Vec<String> {
     let mut seen = BTreeSet::new();
@@ -622,5 +644,13 @@ data = "d.npz"
         assert_eq!(e[0]["mcp.lambda1"], 0.1);
         assert!(e[0].get("data").is_none());
         assert_eq!(e[0]["seeds"], json!([0, 1]));
+        // One curve panel per row, holding that row's configurations only.
+        let rows = comparison_rows(&r, &varying, "mcp.lambda1");
+        let names: Vec<&str> = rows.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["drawer-open", "lever-pull"]);
+        for (row, configs) in &rows {
+            assert_eq!(configs.len(), 3, "{row}");
+            assert!(configs.iter().all(|c| text(&c.params, "task") == *row));
+        }
     }
 }
