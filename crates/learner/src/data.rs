@@ -45,7 +45,8 @@ pub struct TrainData {
     pub segment_len: usize,
     /// Data success rate of episodes, when recorded.
     pub episode_success: Option<f64>,
-    /// Order-independent fingerprint of the arrays (checkpoints refuse other data).
+    /// Fingerprint of the arrays and the whole preference set (checkpoints and the shared
+    /// pretrained cache refuse other data).
     pub fingerprint: u64,
 }
 
@@ -89,9 +90,19 @@ impl TrainData {
         // steps reach (measured: holdout error stuck at ~85 % of the variance).
         let (delta_mean, delta_std) = (vec![0f32; d], vec![1f32; d]);
         let act: Vec<f32> = data.actions.iter().copied().collect();
+        // The preferences count in full: two preference sets of the same size over the same
+        // data must not share a checkpoint or a cached r̂ (a sweep once fed one task's
+        // preferences to another task's data, and nothing noticed).
+        let pref_words = prefs.idx0.iter().chain(&prefs.idx1).map(|&i| i as u64);
+        let label_words = prefs.labels.iter().map(|y| u64::from(y.to_bits()));
+        let sampled = raw_obs.iter().step_by(7).chain(act.iter().step_by(3));
         let mut fingerprint = 0xcbf2_9ce4_8422_2325_u64;
-        for x in raw_obs.iter().step_by(7).chain(act.iter().step_by(3)) {
-            fingerprint = (fingerprint ^ u64::from(x.to_bits())).wrapping_mul(0x1000_0000_01b3);
+        for w in sampled
+            .map(|x| u64::from(x.to_bits()))
+            .chain(pref_words)
+            .chain(label_words)
+        {
+            fingerprint = (fingerprint ^ w).wrapping_mul(0x1000_0000_01b3);
         }
         fingerprint ^= (n as u64) << 32 ^ prefs.len() as u64;
         Ok(Self {

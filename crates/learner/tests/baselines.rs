@@ -234,3 +234,24 @@ fn a_resumed_iql_run_ends_with_the_weights_of_an_uninterrupted_one() {
     let e = Iql::resume(other, data, training_device(), &ckpt).unwrap_err();
     assert!(e.to_string().contains("different config"), "{e}");
 }
+
+/// Two preference sets of one size over one dataset must not look like the same training
+/// data: checkpoints and the shared r̂/P̂ cache are keyed by this fingerprint.
+#[test]
+fn the_data_fingerprint_covers_the_preference_labels_and_pairs() {
+    let (episodes, n) = (4, 4 * EP);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut draw = |k: usize| -> Vec<f32> { (0..k).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    let (obs, act, next, rew) = (draw(n * D), draw(n * A), draw(n * D), draw(n));
+    let data = common::dataset(obs, act, next, rew.clone(), D, A, episodes, EP);
+    let prefs = common::preferences(&rew, episodes, EP, 20, &mut ChaCha8Rng::seed_from_u64(4));
+    let fp = |p: &mcp_dataset::Preferences| TrainData::new(&data, p).unwrap().fingerprint;
+    assert_eq!(fp(&prefs), fp(&prefs.clone()));
+    let mut flipped = prefs.clone();
+    flipped.labels.iter_mut().for_each(|y| *y = 1.0 - *y);
+    assert_ne!(flipped.labels, prefs.labels);
+    assert_ne!(fp(&prefs), fp(&flipped));
+    let mut moved = prefs.clone();
+    moved.idx1[0] = (moved.idx1[0] + 1) % (n - 10);
+    assert_ne!(fp(&prefs), fp(&moved));
+}

@@ -3,7 +3,7 @@
 //! snapshots are evaluated by the evaluator nodes), renews the lease while it runs, and
 //! reports the trial's score (mean of its last 5 evaluations) and curve, or its failure.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
@@ -193,6 +193,27 @@ impl Drop for Learner {
     }
 }
 
+/// The name of the preference file of (data, n, flip, seed). It spells the whole data path:
+/// `data/drawer-open/dataset.npz` and `data/lever-pull/dataset.npz` share a file stem, and
+/// naming by the stem once gave lever-pull trials drawer-open's preferences.
+fn prefs_name(data: &str, n: &str, flip: &str, seed: u64) -> String {
+    let data: String = data
+        .trim_end_matches(".npz")
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '.' {
+                c
+            } else {
+                '-'
+            }
+        })
+        .collect();
+    format!(
+        "{}-n{n}-flip{flip}-s{seed}.npz",
+        data.trim_matches(['-', '.'])
+    )
+}
+
 /// The trial's preference file, sampled once per (data, n, flip, seed) and shared.
 fn prefs_file(
     cfg: &WorkerConfig,
@@ -201,13 +222,9 @@ fn prefs_file(
     flip: &str,
     seed: u64,
 ) -> std::result::Result<PathBuf, String> {
-    let stem = Path::new(data)
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
     let dir = cfg.dir.join("prefs");
     std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
-    let path = dir.join(format!("{stem}-n{n}-flip{flip}-s{seed}.npz"));
+    let path = dir.join(prefs_name(data, n, flip, seed));
     if !path.exists() {
         let tmp = dir.join(format!(
             ".{}-{}.npz",
@@ -448,4 +465,34 @@ fn run_trial(
     drop(learner);
     drop(subs);
     outcome
+}
+
+#[cfg(test)]
+mod tests {
+    use super::prefs_name;
+
+    #[test]
+    fn preference_files_of_two_datasets_with_one_file_stem_differ() {
+        let a = prefs_name("data/drawer-open/dataset.npz", "500", "0.0", 0);
+        let b = prefs_name("data/lever-pull/dataset.npz", "500", "0.0", 0);
+        assert_ne!(a, b);
+        assert_eq!(a, "data-drawer-open-dataset-n500-flip0.0-s0.npz");
+        assert_eq!(
+            prefs_name("/abs/x y/d.npz", "1000", "0.1", 2),
+            "abs-x-y-d-n1000-flip0.1-s2.npz"
+        );
+        // Every sampling field is part of the name.
+        assert_ne!(
+            a,
+            prefs_name("data/drawer-open/dataset.npz", "1000", "0.0", 0)
+        );
+        assert_ne!(
+            a,
+            prefs_name("data/drawer-open/dataset.npz", "500", "0.1", 0)
+        );
+        assert_ne!(
+            a,
+            prefs_name("data/drawer-open/dataset.npz", "500", "0.0", 1)
+        );
+    }
 }
