@@ -5,6 +5,7 @@
 # and stops them all when the sweep finishes, on Ctrl-C, or with `deploy/stop.sh sweeps/<id>`.
 #   deploy/launch.sh deploy/sweeps/table3-drawer-open.toml [--workers 1] [--evaluators 1]
 #                    [--concurrent 1] [--eval-episodes 100] [--port 7447] [--resume]
+#                    [--only FIELD=VALUE[,VALUE…]]…   # a part of the sweep (`mcp sweep start --only`)
 # Multi-host: run `mcp router --listen tcp/0.0.0.0:7447` and this script's coordinator on one
 # host, then `mcp worker --router tcp/HOST:7447 --sweep <id>` and `mcp evaluator --router
 # tcp/HOST:7447` on the others (README, "Sweeps on several machines").
@@ -12,7 +13,7 @@ set -euo pipefail
 source "$(dirname "$0")/env.sh"
 SPEC=${1:?usage: deploy/launch.sh SWEEP.toml [--workers K] [--evaluators M] [--concurrent C] [--port P] [--resume]}
 shift
-WORKERS=1; EVALUATORS=1; CONCURRENT=1; PORT=7447; RESUME=0; EPISODES=100
+WORKERS=1; EVALUATORS=1; CONCURRENT=1; PORT=7447; RESUME=0; EPISODES=100; ONLY=()
 while [ $# -gt 0 ]; do
     case $1 in
         --workers) WORKERS=$2; shift 2 ;;
@@ -21,13 +22,14 @@ while [ $# -gt 0 ]; do
         --port) PORT=$2; shift 2 ;;
         --eval-episodes) EPISODES=$2; shift 2 ;;
         --resume) RESUME=1; shift ;;
+        --only) ONLY+=(--only "$2"); shift 2 ;;
         *) echo "unknown argument $1" >&2; exit 2 ;;
     esac
 done
 "$MCP_ROOT/deploy/setup.sh" >/dev/null
 unset RUST_BACKTRACE
 # sed reads the whole plan (`head -1` would close the pipe under a long plan).
-ID=$("$MCP_BIN" sweep plan "$SPEC" | sed -n -E '1s/^sweep ([^:]+):.*/\1/p')
+ID=$("$MCP_BIN" sweep plan "$SPEC" "${ONLY[@]}" | sed -n -E '1s/^sweep ([^:]+):.*/\1/p')
 [ -n "$ID" ] || { echo "error: could not read the sweep id from $SPEC" >&2; exit 1; }
 DIR=sweeps/$ID
 NODES=$DIR/nodes
@@ -51,7 +53,8 @@ for _ in $(seq 100); do (exec 3<>"/dev/tcp/127.0.0.1/$PORT") 2>/dev/null && brea
 if [ "$RESUME" = 1 ]; then
     start coordinator "$MCP_BIN" sweep resume --dir "$DIR" --router "$ENDPOINT" --exit-when-finished
 else
-    start coordinator "$MCP_BIN" sweep start "$SPEC" --dir "$DIR" --router "$ENDPOINT" --exit-when-finished
+    # A resumed sweep's journal already holds the trials it runs (all, or the --only part).
+    start coordinator "$MCP_BIN" sweep start "$SPEC" "${ONLY[@]}" --dir "$DIR" --router "$ENDPOINT" --exit-when-finished
 fi
 start recorder "$MCP_BIN" recorder --router "$ENDPOINT" --dir "$DIR/runs"
 for i in $(seq "$EVALUATORS"); do

@@ -8,7 +8,10 @@
 # `mcp sweep report` and the per-row curve figures in docs/figures/. Safe to run again: a
 # finished sweep only re-reports, an interrupted one
 # resumes. 25 evaluation episodes per snapshot (authors' protocol); extra arguments go to
-# launch.sh (e.g. --eval-episodes 50 overrides that).
+# launch.sh (e.g. --eval-episodes 50 overrides that). A part of the table, with the trial ids
+# and seeds it has in the whole:
+#   deploy/sweep-table.sh table2 --only task=lever-pull
+# replaces those rows' entries in the results file and keeps the others (`sweep report --merge`).
 set -euo pipefail
 source "$(dirname "$0")/env.sh"
 cd "$MCP_ROOT"
@@ -32,7 +35,10 @@ RESUME=()
 [ -f "sweeps/$ID/journal.jsonl" ] && RESUME=(--resume)
 "$MCP_ROOT/deploy/launch.sh" "$SPEC" --workers 1 --concurrent 2 --evaluators 1 --eval-episodes 25 \
     "${RESUME[@]}" "$@"
-"$MCP_BIN" sweep report --dir "sweeps/$ID" "${OUT[@]}" --command "deploy/sweep-table.sh $TABLE"
+MERGE=()
+case " $* " in *" --only "*) MERGE=(--merge) ;; esac
+"$MCP_BIN" sweep report --dir "sweeps/$ID" "${OUT[@]}" "${MERGE[@]}" \
+    --command "deploy/sweep-table.sh $TABLE${*:+ $*}"
 # The per-row mean curves go next to the results: docs/figures/table2-drawer-open-500.png,
 # docs/figures/table3-lambda1.png, …
 mkdir -p docs/figures

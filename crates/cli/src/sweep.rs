@@ -43,6 +43,11 @@ enum SweepCommand {
     /// Start a sweep: the coordinator (journal in its directory; refused if one exists).
     Start {
         spec: PathBuf,
+        /// Run only the trials whose FIELD is one of the values (repeatable; e.g.
+        /// `--only task=lever-pull --only algorithm=pt,mcp`): a part of the sweep, with the
+        /// ids and seeds its trials have in the whole.
+        #[arg(long, value_name = "FIELD=VALUE[,VALUE…]")]
+        only: Vec<String>,
         #[command(flatten)]
         coord: CoordArgs,
     },
@@ -68,11 +73,19 @@ enum SweepCommand {
         /// The command that produced the sweep, recorded in those JSON files.
         #[arg(long)]
         command: Option<String>,
+        /// This sweep is a part (`sweep start --only`) of the table in --comparison-out:
+        /// keep that file's entries for configurations this sweep did not run, replace the
+        /// others. Each entry records the date it was measured.
+        #[arg(long, requires = "comparison_out")]
+        merge: bool,
     },
     /// Validate a sweep file and print the trials it expands to (nothing runs).
     Plan {
         /// The sweep file (TOML; see crates/sweep/src/spec.rs).
         spec: PathBuf,
+        /// Only the trials whose FIELD is one of the values, as `sweep start --only`.
+        #[arg(long, value_name = "FIELD=VALUE[,VALUE…]")]
+        only: Vec<String>,
         /// One JSON object per trial instead of the table.
         #[arg(long)]
         json: bool,
@@ -96,10 +109,20 @@ fn coord_config(c: CoordArgs, default_dir: Option<PathBuf>) -> Result<Coordinato
 
 pub fn sweep(a: SweepArgs) -> Result<()> {
     match a.command {
-        SweepCommand::Start { spec, coord } => {
+        SweepCommand::Start { spec, only, coord } => {
             let text = std::fs::read_to_string(&spec)
                 .with_context(|| format!("reading {}", spec.display()))?;
-            let s = SweepSpec::parse(&text, &spec.display().to_string())?;
+            let mut s = SweepSpec::parse(&text, &spec.display().to_string())?;
+            let whole = s.trials.len();
+            s.retain_filters(&only)?;
+            if !only.is_empty() {
+                tracing::info!(
+                    "part of sweep {}: {} of its {whole} trials (--only {})",
+                    s.id,
+                    s.trials.len(),
+                    only.join(" --only ")
+                );
+            }
             let cfg = coord_config(coord, Some(PathBuf::from("sweeps").join(s.id.as_str())))?;
             let stop = mcp_bus::shutdown_flag()?;
             coordinator::start(&s, &text, &cfg, stop)?;
@@ -116,14 +139,17 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
             sensitivity_out,
             comparison_out,
             command,
+            merge,
         } => report(
             &dir,
             sensitivity_out.as_deref(),
             comparison_out.as_deref(),
             command,
+            merge,
         ),
-        SweepCommand::Plan { spec, json } => {
-            let s = SweepSpec::load(&spec)?;
+        SweepCommand::Plan { spec, only, json } => {
+            let mut s = SweepSpec::load(&spec)?;
+            s.retain_filters(&only)?;
             if json {
                 for t in &s.trials {
                     println!(
@@ -202,9 +228,13 @@ fn report(
     sensitivity: Option<&Path>,
     comparison: Option<&Path>,
     command: Option<String>,
+    merge: bool,
 ) -> Result<()> {
     let state = Journal::read(&dir.join("journal.jsonl"))?;
     let spec = SweepSpec::load(&dir.join("spec.toml"))?;
+    // A sweep started with --only journals fewer trials than its spec expands to.
+    let part = state.trials.len() < spec.trials.len();
+    let today = crate::results::today();
     coordinator::write_results(dir, &state, &spec.varying)?;
     let results = report::per_config(&state);
     let outputs = [
@@ -214,9 +244,10 @@ fn report(
         ),
         (comparison, report::comparison_json(&results, &spec.varying)),
     ];
-    for (out, mut j) in outputs {
+    for (i, (out, mut j)) in outputs.into_iter().enumerate() {
         let Some(out) = out else { continue };
         let p = state.progress();
+        let is_comparison = i == 1;
         j["sweep"] = json!(state.sweep.as_str());
         j["steps"] = json!({
             "mcp": j["fixed"].get("mcp.steps").cloned(),
@@ -226,8 +257,30 @@ fn report(
         j["score"] = json!(
             "per trial the mean success rate of its last 5 evaluations; mean and (population) std over seeds"
         );
-        j["complete"] = json!(state.is_finished());
+        j["date"] = json!(today);
+        j["complete"] = json!(state.is_finished() && !part);
         j["trials"] = json!({"done": p.done, "failed": p.failed, "total": p.total});
+        if is_comparison {
+            for e in j["entries"].as_array_mut().into_iter().flatten() {
+                e["measured"] = json!(today);
+            }
+        }
+        if is_comparison && merge && out.exists() {
+            let old: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(out)
+                    .with_context(|| format!("reading {}", out.display()))?,
+            )
+            .with_context(|| format!("{} is not a comparison JSON file", out.display()))?;
+            let carried = report::merge_comparison(&mut j, &old);
+            let (done, failed, total, finished) = report::comparison_progress(&j);
+            j["complete"] = json!(finished && total == spec.trials.len());
+            j["trials"] = json!({"done": done, "failed": failed, "total": total});
+            println!(
+                "{}: {carried} entries kept from the earlier file, {} from this sweep",
+                out.display(),
+                j["entries"].as_array().map_or(0, Vec::len) - carried
+            );
+        }
         if let Some(parent) = out.parent() {
             std::fs::create_dir_all(parent)
                 .with_context(|| format!("creating {}", parent.display()))?;

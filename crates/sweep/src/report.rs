@@ -342,6 +342,77 @@ pub fn comparison_json(results: &[ConfigResult], varying: &[String]) -> serde_js
     json!({ "fixed": fixed_params(results), "entries": entries })
 }
 
+/// The fields of a [`comparison_json`] entry that hold its result, not its configuration.
+const RESULT_FIELDS: &[&str] = &[
+    "mean",
+    "std",
+    "seeds",
+    "scores",
+    "failed",
+    "unfinished",
+    "measured",
+];
+
+/// The configuration an entry of [`comparison_json`] is the result of (task, preferences,
+/// algorithm, …).
+fn entry_key(e: &serde_json::Value) -> BTreeMap<String, String> {
+    e.as_object()
+        .into_iter()
+        .flatten()
+        .filter(|(k, _)| !RESULT_FIELDS.contains(&k.as_str()))
+        .map(|(k, v)| (k.clone(), v.to_string()))
+        .collect()
+}
+
+/// Adds to `new` (a [`comparison_json`] of a part of a sweep, run with `--only`) the entries
+/// of `old` (the same table written earlier) for configurations `new` has none of, so that
+/// a table whose rows were measured on different days is one file. Entries of `new` replace
+/// those of `old` with the same configuration. A carried entry keeps its `measured` date
+/// (null when the earlier file did not record one). Returns how many were carried.
+pub fn merge_comparison(new: &mut serde_json::Value, old: &serde_json::Value) -> usize {
+    let have: BTreeSet<BTreeMap<String, String>> = new["entries"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(entry_key)
+        .collect();
+    let carried: Vec<serde_json::Value> = old["entries"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter(|e| !have.contains(&entry_key(e)))
+        .map(|e| {
+            let mut e = e.clone();
+            if e.get("measured").is_none() {
+                e["measured"] = serde_json::Value::Null;
+            }
+            e
+        })
+        .collect();
+    let n = carried.len();
+    if let Some(entries) = new["entries"].as_array_mut() {
+        entries.extend(carried);
+    }
+    // What every trial of the merged table shares: what both parts fixed to the same value
+    // (the part's `task` is not fixed across the whole table).
+    if let Some(fixed) = new["fixed"].as_object_mut() {
+        fixed.retain(|k, v| old["fixed"].get(k) == Some(v));
+    }
+    n
+}
+
+/// Trials done, failed and in all of a [`comparison_json`]'s entries, and whether every
+/// entry is finished (no failed or unfinished seed).
+pub fn comparison_progress(j: &serde_json::Value) -> (usize, usize, usize, bool) {
+    let (mut done, mut failed, mut open) = (0, 0, 0);
+    for e in j["entries"].as_array().into_iter().flatten() {
+        done += e["scores"].as_array().map_or(0, Vec::len);
+        failed += e["failed"].as_u64().unwrap_or(0) as usize;
+        open += e["unfinished"].as_u64().unwrap_or(0) as usize;
+    }
+    (done, failed, done + failed + open, failed + open == 0)
+}
+
 /// The configurations of each row of [`comparison_markdown`], rows in first-seen order:
 /// one learning-curve panel per setting (`drawer-open-500`), one series per `col` value.
 pub fn comparison_rows<'a>(
@@ -644,6 +715,48 @@ data = "d.npz"
         assert_eq!(e[0]["mcp.lambda1"], 0.1);
         assert!(e[0].get("data").is_none());
         assert_eq!(e[0]["seeds"], json!([0, 1]));
+        // A part of the table (the lever-pull row, run later with --only) merged into the
+        // earlier file: its entries replace the earlier ones, the others are carried.
+        let mut earlier = j.clone();
+        earlier["entries"][0]["mean"] = json!(0.99);
+        earlier["entries"][3]["unfinished"] = json!(2);
+        let part: Vec<ConfigResult> = r
+            .iter()
+            .filter(|c| text(&c.params, "task") == "lever-pull")
+            .cloned()
+            .collect();
+        let mut merged = comparison_json(&part, &varying);
+        assert_eq!(merged["entries"].as_array().unwrap().len(), 3);
+        assert_eq!(merged["fixed"]["task"], "lever-pull", "fixed within the part");
+        assert_eq!(merge_comparison(&mut merged, &earlier), 3);
+        let m = merged["entries"].as_array().unwrap();
+        assert_eq!(m.len(), 6);
+        assert!(merged["fixed"].get("task").is_none(), "{}", merged["fixed"]);
+        assert_eq!(merged["fixed"]["data"], "d.npz");
+        let find = |task: &str, l1: f64| {
+            m.iter()
+                .find(|e| e["task"] == task && e["mcp.lambda1"] == l1)
+                .unwrap()
+        };
+        assert_eq!(find("drawer-open", 0.1)["mean"], 0.99, "carried as it was");
+        assert!(find("drawer-open", 0.1)["measured"].is_null());
+        assert_eq!(
+            find("lever-pull", 1.0)["unfinished"],
+            0,
+            "replaced by the part"
+        );
+        // λ1 = 10 on lever-pull has one failed seed.
+        assert_eq!(comparison_progress(&merged), (11, 1, 12, false));
+        assert_eq!(comparison_progress(&earlier), (11, 1, 14, false));
+        let drawer: Vec<ConfigResult> = r
+            .iter()
+            .filter(|c| text(&c.params, "task") == "drawer-open")
+            .cloned()
+            .collect();
+        assert_eq!(
+            comparison_progress(&comparison_json(&drawer, &varying)),
+            (6, 0, 6, true)
+        );
         // One curve panel per row, holding that row's configurations only.
         let rows = comparison_rows(&r, &varying, "mcp.lambda1");
         let names: Vec<&str> = rows.iter().map(|(n, _)| n.as_str()).collect();

@@ -359,6 +359,53 @@ impl SweepSpec {
         })
     }
 
+    /// Keeps only the trials whose `field` is one of `values` (`--only task=lever-pull`,
+    /// `--only algorithm=pt,mcp`): a part of a sweep, run on its own (another day, another
+    /// machine). Trials keep the ids and seeds they have in the whole sweep, so a part runs
+    /// exactly the trials the whole would. A field no trial sets, or a value that selects
+    /// nothing, is an error rather than an empty sweep.
+    pub fn retain_only(&mut self, field: &str, values: &[String]) -> Result<()> {
+        let err = |problem: String| SweepError::Spec {
+            file: format!("--only {field}={}", values.join(",")),
+            problem,
+        };
+        let present: BTreeSet<String> = self
+            .trials
+            .iter()
+            .filter_map(|t| t.params.get(field).map(value_text))
+            .collect();
+        if present.is_empty() {
+            return Err(err(format!("no trial of sweep {} sets `{field}`", self.id)));
+        }
+        if let Some(v) = values.iter().find(|v| !present.contains(*v)) {
+            return Err(err(format!(
+                "no trial has {field}={v} (its values: {})",
+                present.into_iter().collect::<Vec<_>>().join(", ")
+            )));
+        }
+        self.trials.retain(|t| {
+            t.params
+                .get(field)
+                .is_some_and(|v| values.contains(&value_text(v)))
+        });
+        Ok(())
+    }
+
+    /// Applies `field=v1,v2` filters (see [`SweepSpec::retain_only`]) in turn.
+    pub fn retain_filters(&mut self, filters: &[String]) -> Result<()> {
+        for f in filters {
+            let Some((field, values)) = f.split_once('=') else {
+                return Err(SweepError::Spec {
+                    file: format!("--only {f}"),
+                    problem: "expected FIELD=VALUE[,VALUE…], e.g. task=lever-pull".into(),
+                });
+            };
+            let values: Vec<String> = values.split(',').map(|v| v.trim().to_owned()).collect();
+            self.retain_only(field.trim(), &values)?;
+        }
+        Ok(())
+    }
+
     /// One line per trial: id, seed and the varying fields.
     pub fn describe_trials(&self) -> Vec<String> {
         self.trials
@@ -449,6 +496,40 @@ flip = 0.0
 preferences = 1000
 flip = 0.1
 "#;
+
+    #[test]
+    fn only_keeps_the_matching_trials_with_their_ids_and_refuses_what_selects_nothing() {
+        let whole = SweepSpec::parse(OK, "ok.toml").unwrap();
+        let mut part = whole.clone();
+        part.retain_filters(&["preferences=1000".into(), "mcp.lambda2=0.1,10.0".into()])
+            .unwrap();
+        assert_eq!(part.trials.len(), 2 * 2 * 3);
+        for t in &part.trials {
+            assert_eq!(t.params["preferences"], ParamValue::Int(1000));
+            assert_ne!(t.params["mcp.lambda2"], ParamValue::Float(1.0));
+            // The same trial, by id, as in the whole sweep.
+            assert!(whole.trials.contains(t), "{t:?}");
+        }
+        assert_eq!(part.varying, whole.varying);
+        let e = whole.clone().retain_filters(&["preferences=700".into()]);
+        let msg = e.unwrap_err().to_string();
+        assert!(
+            msg.contains("no trial has preferences=700 (its values: 1000, 500)"),
+            "{msg}"
+        );
+        let msg = whole
+            .clone()
+            .retain_filters(&["nosuch=1".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("no trial of sweep t3 sets `nosuch`"), "{msg}");
+        let msg = whole
+            .clone()
+            .retain_filters(&["task".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("expected FIELD=VALUE"), "{msg}");
+    }
 
     #[test]
     fn expands_grid_coupled_and_seeds() {
