@@ -727,7 +727,10 @@ data = "d.npz"
             .collect();
         let mut merged = comparison_json(&part, &varying);
         assert_eq!(merged["entries"].as_array().unwrap().len(), 3);
-        assert_eq!(merged["fixed"]["task"], "lever-pull", "fixed within the part");
+        assert_eq!(
+            merged["fixed"]["task"], "lever-pull",
+            "fixed within the part"
+        );
         assert_eq!(merge_comparison(&mut merged, &earlier), 3);
         let m = merged["entries"].as_array().unwrap();
         assert_eq!(m.len(), 6);

@@ -511,24 +511,17 @@ flip = 0.1
             assert!(whole.trials.contains(t), "{t:?}");
         }
         assert_eq!(part.varying, whole.varying);
-        let e = whole.clone().retain_filters(&["preferences=700".into()]);
-        let msg = e.unwrap_err().to_string();
-        assert!(
-            msg.contains("no trial has preferences=700 (its values: 1000, 500)"),
-            "{msg}"
-        );
-        let msg = whole
-            .clone()
-            .retain_filters(&["nosuch=1".into()])
-            .unwrap_err()
-            .to_string();
-        assert!(msg.contains("no trial of sweep t3 sets `nosuch`"), "{msg}");
-        let msg = whole
-            .clone()
-            .retain_filters(&["task".into()])
-            .unwrap_err()
-            .to_string();
-        assert!(msg.contains("expected FIELD=VALUE"), "{msg}");
+        for (filter, refusal) in [
+            (
+                "preferences=700",
+                "no trial has preferences=700 (its values: 1000, 500)",
+            ),
+            ("nosuch=1", "no trial of sweep t3 sets `nosuch`"),
+            ("task", "expected FIELD=VALUE"),
+        ] {
+            let e = whole.clone().retain_filters(&[filter.into()]).unwrap_err();
+            assert!(e.to_string().contains(refusal), "{filter}: {e}");
+        }
     }
 
     #[test]
