@@ -237,17 +237,22 @@ fn report(
     let today = crate::results::today();
     coordinator::write_results(dir, &state, &spec.varying)?;
     let results = report::per_config(&state);
+    // (where, whether it is the comparison layout, what)
     let outputs = [
         (
             sensitivity,
+            false,
             report::sensitivity_json(&results, &spec.varying),
         ),
-        (comparison, report::comparison_json(&results, &spec.varying)),
+        (
+            comparison,
+            true,
+            report::comparison_json(&results, &spec.varying),
+        ),
     ];
-    for (i, (out, mut j)) in outputs.into_iter().enumerate() {
+    for (out, is_comparison, mut j) in outputs {
         let Some(out) = out else { continue };
         let p = state.progress();
-        let is_comparison = i == 1;
         j["sweep"] = json!(state.sweep.as_str());
         j["steps"] = json!({
             "mcp": j["fixed"].get("mcp.steps").cloned(),
