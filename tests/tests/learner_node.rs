@@ -107,22 +107,17 @@ fn learner_publishes_snapshots_and_metrics_and_serves_late_joiners() {
     let live = snaps.lock().unwrap().last().unwrap().clone();
     assert!(fetched[3].weights == live.weights);
     let obs: Vec<f32> = (0..39 * 3).map(|i| (i % 7) as f32 * 0.1).collect();
-    let mut r1 = rand_chacha_seed();
-    let mut r2 = rand_chacha_seed();
     let dev = inference_device();
+    let mean_action = vec![0.0; 4 * 3];
     assert_eq!(
         Actor::from_snapshot(&fetched[3], &dev)
             .unwrap()
-            .act(&obs, true, &mut r1),
+            .act(&obs, &mean_action),
         Actor::from_snapshot(&live, &dev)
             .unwrap()
-            .act(&obs, true, &mut r2)
+            .act(&obs, &mean_action)
     );
     learner.kill();
-}
-
-fn rand_chacha_seed() -> rand_chacha::ChaCha8Rng {
-    rand::SeedableRng::seed_from_u64(0)
 }
 
 #[test]

@@ -198,6 +198,7 @@ pub fn bench_eval(a: BenchEvalArgs) -> Result<()> {
             &[256, 256, 256],
             Activation::Relu,
             (-5.0, 2.0),
+            mcp_learner::nets::PolicyHead::TanhGaussian,
             &mut rng,
             &device,
         ),

@@ -1,11 +1,13 @@
 //! Local evaluation of policy snapshots through the sim-bridge (SPEC §5): `mcp eval` scores
-//! every scheduled snapshot of a run directory (or one file) and writes the curve.
+//! every scheduled snapshot of a run directory (or one file) both ways — mean action and
+//! sampled actions on the same reset seeds — and appends the results to `evals.jsonl`.
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use mcp_evaluator::rollout::{EvalSpec, evaluate_resilient};
 use mcp_learner::device::inference_device;
 use mcp_learner::snapshot::Actor;
+use mcp_proto::keys::Id;
 use mcp_proto::msg::{EvalProtocol, PolicySnapshot};
 use mcp_sim_bridge::{BridgeConfig, EnvPool};
 use std::io::Write;
@@ -20,6 +22,8 @@ pub struct EvalArgs {
     /// One snapshot file.
     #[arg(long)]
     pub snapshot: Option<PathBuf>,
+    /// Episode-end rule: `authors` stops an episode at its first success, `lire` runs it to
+    /// the horizon. Every episode is played with the mean action and with sampled actions.
     #[arg(long, value_enum, default_value = "authors")]
     pub protocol: ProtocolArg,
     /// Episodes per snapshot (default: the protocol's, 100 or 50).
@@ -78,6 +82,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         None => None,
     };
     let never = AtomicBool::new(false);
+    let local = Id::new("local-eval").context("evaluator id")?;
     for (_, path) in files {
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
         let snap: PolicySnapshot = mcp_proto::codec::decode(&bytes)
@@ -103,22 +108,11 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             seed: a.seed,
             step: snap.step,
         };
-        let r = evaluate_resilient(p, &actor, spec, 3, &never)?;
-        println!(
-            "step {:>7}: success {:5.1} %  return {:8.1}  length {:5.1}  ({} episodes, {:.1} s)",
-            r.step,
-            100.0 * r.success_rate,
-            r.mean_return,
-            r.mean_length,
-            r.episodes,
-            r.wall_s
-        );
+        let o = evaluate_resilient(p, &actor, spec, 3, &never)?;
+        println!("{}", o.summary_line());
         if let Some(f) = out_file.as_mut() {
-            let mut v = serde_json::to_value(&r)?;
-            v.as_object_mut().map(|o| o.remove("episode_success"));
-            v["protocol"] = serde_json::to_value(protocol)?;
-            v["seed"] = a.seed.into();
-            writeln!(f, "{v}").context("writing evals.jsonl")?;
+            let r = o.result(&snap.run_id, protocol, &local, a.seed);
+            writeln!(f, "{}", serde_json::to_string(&r)?).context("writing evals.jsonl")?;
         }
     }
     Ok(())

@@ -27,6 +27,8 @@ pub struct EvaluatorArgs {
     /// Evaluate one run only (default: every run on the bus).
     #[arg(long)]
     run: Option<String>,
+    /// Episode-end rule (default `authors`: stop at the first success; `lire`: to the horizon).
+    /// Every episode is played with the mean action and with sampled actions.
     #[arg(long, value_enum)]
     protocol: Option<ProtocolArg>,
     /// Episodes per snapshot (default: the protocol's, 100 or 50).
@@ -170,7 +172,7 @@ pub struct PlotArgs {
     /// Run directories holding `evals.jsonl` (the recorder's or `mcp eval`'s).
     #[arg(long, num_args = 1.., required = true)]
     runs: Vec<PathBuf>,
-    #[arg(long, default_value = "success rate")]
+    #[arg(long, default_value = "deterministic success rate (mean action)")]
     title: String,
     #[arg(long)]
     out: PathBuf,
@@ -185,7 +187,10 @@ pub fn plot(a: PlotArgs) -> Result<()> {
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default(),
-            points: points.into_iter().collect(),
+            points: points
+                .into_iter()
+                .map(|(step, r)| (step, r.deterministic))
+                .collect(),
         });
     }
     learning_curves(&a.out, &a.title, &series)?;

@@ -278,7 +278,7 @@ impl Ledger {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mcp_proto::msg::{Activation, EvalProtocol, NormStats, PolicyArch};
+    use mcp_proto::msg::{Activation, EvalProtocol, NormStats, PolicyArch, PolicyHead};
 
     fn id(s: &str) -> Id {
         Id::new(s).unwrap()
@@ -298,6 +298,7 @@ mod tests {
                 activation: Activation::Relu,
                 log_std_min: -5.0,
                 log_std_max: 2.0,
+                head: PolicyHead::TanhGaussian,
             },
             norm: NormStats {
                 mean: vec![0.0],
@@ -318,6 +319,9 @@ mod tests {
             success_rate: 1.0,
             mean_return: 1.0,
             episode_lengths: vec![10],
+            stochastic_success_rate: 0.0,
+            stochastic_mean_return: 0.0,
+            stochastic_episode_lengths: vec![10],
             wall_s: 0.1,
             evaluator_id: id(by),
             seed: 0,

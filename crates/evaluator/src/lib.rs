@@ -46,7 +46,8 @@ pub struct EvaluatorConfig {
     pub id: Option<String>,
     /// Follow one run; `None`: every run.
     pub run: Option<Id>,
-    /// SPEC §5 protocol: `authors` (100 stochastic episodes, stop at first success) or `lire`.
+    /// SPEC §5 episode-end rule: `authors` (100 episodes, each stopped at its first success) or
+    /// `lire` (50, to the horizon); every episode is played with the mean action and sampled.
     pub protocol: EvalProtocol,
     /// Episodes per snapshot (default: the protocol's).
     pub episodes: Option<u32>,

@@ -364,36 +364,13 @@ impl Control<'_> {
         match outcome {
             Ok(o) => {
                 let r = EvalResult {
-                    run_id: key.0.clone(),
-                    step: key.1,
-                    protocol: self.cfg.protocol,
-                    episodes: o.episodes,
-                    success_rate: o.success_rate,
-                    mean_return: o.mean_return,
-                    episode_lengths: o.episode_lengths.clone(),
-                    wall_s: o.wall_s,
-                    evaluator_id: self.ledger.me().clone(),
-                    seed: self.cfg.seed,
                     snapshot_unix_ms: snap_ms,
                     started_unix_ms,
+                    ..o.result(&key.0, self.cfg.protocol, self.ledger.me(), self.cfg.seed)
                 };
                 let bytes = codec::encode_json(&r)?;
                 put_reliable(self.session, &keys::eval_result(&key.0, Some(key.1)), bytes)?;
-                println!(
-                    "{} step {:>7}: success {:5.1} %  return {:8.1}  length {:5.1}  ({} episodes, {:.1} s{})",
-                    key.0,
-                    key.1,
-                    100.0 * o.success_rate,
-                    o.mean_return,
-                    o.mean_length,
-                    o.episodes,
-                    o.wall_s,
-                    if o.worker_restarts > 0 {
-                        format!(", {} worker restarts", o.worker_restarts)
-                    } else {
-                        String::new()
-                    }
-                );
+                println!("{} {}", key.0, o.summary_line());
                 self.ledger.on_result(r);
                 self.summary.evaluated.push(key);
             }

@@ -1,12 +1,19 @@
-//! The evaluation protocol of SPEC §5 on an [`EnvPool`]: `episodes` episodes of at most the
-//! task's horizon, stochastic or deterministic actions, success at the first success flag
-//! (authors) or anywhere in the full episode (LiRE).
+//! The evaluation protocol of SPEC §5 on an [`EnvPool`]: `episodes` reset seeds, each played
+//! twice — with the mean action (deterministic, the score) and with sampled actions
+//! (stochastic) — to the task's horizon or, under the authors' rule, to the first success.
+//!
+//! Nothing depends on the pool's shape (workers × environments): episode `i` resets with seed
+//! `seed·1_000_003 + i`, and its stochastic play draws its action noise from a stream of its
+//! own, seeded by `(seed, step, i)`, so which environment plays it and beside which others
+//! does not change a single action.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
+use mcp_learner::data::normals;
 use mcp_learner::snapshot::Actor;
-use mcp_proto::msg::EvalProtocol;
+use mcp_proto::keys::Id;
+use mcp_proto::msg::{EvalProtocol, EvalResult};
 use mcp_sim_bridge::EnvPool;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -14,24 +21,106 @@ use serde::Serialize;
 
 use crate::{EvaluatorError, Result};
 
-/// What one evaluation measured.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct EvalOutcome {
-    pub step: u64,
-    pub episodes: u32,
+/// What one mode (mean or sampled actions) measured over the evaluation's episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Default)]
+pub struct ModeOutcome {
     pub success_rate: f64,
     pub mean_return: f64,
     pub mean_length: f64,
     /// Per episode, in episode order (episode `i` reset with seed `seed·1_000_003 + i`).
     pub episode_lengths: Vec<u32>,
     pub episode_success: Vec<bool>,
+    pub episode_returns: Vec<f64>,
+}
+
+impl ModeOutcome {
+    fn new(episodes: usize) -> Self {
+        Self {
+            episode_lengths: vec![0; episodes],
+            episode_success: vec![false; episodes],
+            episode_returns: vec![0.0; episodes],
+            ..Self::default()
+        }
+    }
+
+    fn summarise(&mut self) {
+        let n = self.episode_lengths.len() as f64;
+        self.success_rate = self.episode_success.iter().filter(|&&s| s).count() as f64 / n;
+        self.mean_return = self.episode_returns.iter().sum::<f64>() / n;
+        self.mean_length = self
+            .episode_lengths
+            .iter()
+            .map(|&l| f64::from(l))
+            .sum::<f64>()
+            / n;
+    }
+}
+
+/// What one evaluation measured: the same episodes with the mean action and with sampled
+/// actions.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalOutcome {
+    pub step: u64,
+    pub episodes: u32,
+    pub deterministic: ModeOutcome,
+    pub stochastic: ModeOutcome,
     pub wall_s: f64,
     /// Python workers restarted (and the evaluation re-run) on the way.
     pub worker_restarts: u32,
 }
 
-/// What to evaluate: the protocol, how many episodes, the reset seed, and the snapshot's step
-/// (which also seeds the action noise).
+impl EvalOutcome {
+    /// The wire result of this outcome for `run` (publish and start times left 0).
+    pub fn result(
+        &self,
+        run: &Id,
+        protocol: EvalProtocol,
+        evaluator: &Id,
+        seed: u64,
+    ) -> EvalResult {
+        let (det, sto) = (&self.deterministic, &self.stochastic);
+        EvalResult {
+            run_id: run.clone(),
+            step: self.step,
+            protocol,
+            episodes: self.episodes,
+            success_rate: det.success_rate,
+            mean_return: det.mean_return,
+            episode_lengths: det.episode_lengths.clone(),
+            stochastic_success_rate: sto.success_rate,
+            stochastic_mean_return: sto.mean_return,
+            stochastic_episode_lengths: sto.episode_lengths.clone(),
+            wall_s: self.wall_s,
+            evaluator_id: evaluator.clone(),
+            seed,
+            snapshot_unix_ms: 0,
+            started_unix_ms: 0,
+        }
+    }
+
+    /// One line for a log: both modes' success and return.
+    pub fn summary_line(&self) -> String {
+        let (det, sto) = (&self.deterministic, &self.stochastic);
+        format!(
+            "step {:>7}: success {:5.1} % deterministic, {:5.1} % stochastic  return {:8.1} / {:8.1}  ({} episodes each, {:.1} s{})",
+            self.step,
+            100.0 * det.success_rate,
+            100.0 * sto.success_rate,
+            det.mean_return,
+            sto.mean_return,
+            self.episodes,
+            self.wall_s,
+            if self.worker_restarts > 0 {
+                format!(", {} worker restarts", self.worker_restarts)
+            } else {
+                String::new()
+            }
+        )
+    }
+}
+
+/// What to evaluate: the protocol (the episode-end rule), how many episodes, the reset seed,
+/// and the snapshot's step (which also seeds the action noise).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct EvalSpec {
     pub protocol: EvalProtocol,
@@ -40,9 +129,34 @@ pub struct EvalSpec {
     pub step: u64,
 }
 
-/// Runs `spec.episodes` episodes of `actor` on the pool under `spec.protocol`. Episode `i`
-/// resets with seed `seed·1_000_003 + i`, so which episodes are played does not depend on the
-/// pool's shape; the action noise comes from one ChaCha stream seeded by `(seed, step)`.
+/// The reset seed of episode `i`.
+pub fn reset_seed(seed: u64, episode: u32) -> u64 {
+    seed.wrapping_mul(1_000_003)
+        .wrapping_add(u64::from(episode))
+}
+
+/// The action-noise stream of episode `i`'s stochastic play of the snapshot at `step`.
+pub fn noise_stream(seed: u64, step: u64, episode: u32) -> ChaCha8Rng {
+    let mut key = [0u8; 32];
+    key[..8].copy_from_slice(&seed.to_le_bytes());
+    key[8..16].copy_from_slice(&step.to_le_bytes());
+    key[16..20].copy_from_slice(&episode.to_le_bytes());
+    key[24..].copy_from_slice(b"mcp-eval");
+    ChaCha8Rng::from_seed(key)
+}
+
+/// One play of an episode in progress on an environment.
+struct Play {
+    episode: u32,
+    /// `Some`: sampled actions from this stream; `None`: the mean action.
+    noise: Option<ChaCha8Rng>,
+    ret: f64,
+    len: usize,
+    success: bool,
+}
+
+/// Runs `spec.episodes` episodes of `actor` on the pool, each with the mean action and with
+/// sampled actions, under `spec.protocol`'s episode-end rule.
 pub fn evaluate(
     pool: &mut EnvPool,
     actor: &Actor,
@@ -72,73 +186,89 @@ pub fn evaluate(
     }
     let n = pool.num_envs();
     let (d, a) = (info.obs_dim, info.act_dim);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ step.rotate_left(17));
-    let mut obs = vec![0f32; n * d];
-    let mut episode_of: Vec<Option<u32>> = vec![None; n];
+    let mut modes = [
+        ModeOutcome::new(episodes as usize),
+        ModeOutcome::new(episodes as usize),
+    ];
+    // Plays j = 0..2E: episode j / 2, mean action when j is even, sampled when odd.
+    let plays = 2 * episodes;
     let mut next = 0u32;
-    let (mut ret, mut len, mut succ) = (vec![0f64; n], vec![0usize; n], vec![false; n]);
-    let mut lengths = vec![0u32; episodes as usize];
-    let mut success = vec![false; episodes as usize];
-    let (mut returns, mut done) = (0f64, 0u32);
+    let mut done = 0u32;
+    let mut obs = vec![0f32; n * d];
+    let mut playing: Vec<Option<Play>> = (0..n).map(|_| None).collect();
     let start = |env: usize,
                  next: &mut u32,
                  obs: &mut Vec<f32>,
-                 episode_of: &mut Vec<Option<u32>>,
+                 playing: &mut Vec<Option<Play>>,
                  pool: &mut EnvPool|
      -> Result<()> {
-        if *next >= episodes {
-            episode_of[env] = None;
+        playing[env] = None;
+        if *next >= plays {
             return Ok(());
         }
-        let o = pool.reset_envs(
-            &[env],
-            &[seed.wrapping_mul(1_000_003).wrapping_add(u64::from(*next))],
-        )?;
+        let (episode, sampled) = (*next / 2, *next % 2 == 1);
+        let o = pool.reset_envs(&[env], &[reset_seed(seed, episode)])?;
         obs[env * d..(env + 1) * d].copy_from_slice(&o);
-        episode_of[env] = Some(*next);
+        playing[env] = Some(Play {
+            episode,
+            noise: sampled.then(|| noise_stream(seed, step, episode)),
+            ret: 0.0,
+            len: 0,
+            success: false,
+        });
         *next += 1;
         Ok(())
     };
     for env in 0..n {
-        start(env, &mut next, &mut obs, &mut episode_of, pool)?;
+        start(env, &mut next, &mut obs, &mut playing, pool)?;
     }
-    while done < episodes {
+    let mut eps = vec![0f32; n * a];
+    while done < plays {
         if abort.load(Ordering::Relaxed) {
             return Err(EvaluatorError::Aborted);
         }
-        let active: Vec<usize> = (0..n).filter(|&e| episode_of[e].is_some()).collect();
-        let actions = actor.act(&obs, protocol.deterministic(), &mut rng);
+        let active: Vec<usize> = (0..n).filter(|&e| playing[e].is_some()).collect();
+        for e in 0..n {
+            let row = &mut eps[e * a..(e + 1) * a];
+            match playing[e].as_mut().and_then(|p| p.noise.as_mut()) {
+                Some(rng) => row.copy_from_slice(&normals(a, rng)),
+                None => row.fill(0.0),
+            }
+        }
+        let actions = actor.act(&obs, &eps);
         debug_assert_eq!(actions.len(), n * a);
         let batch = pool.step(&actions, Some(&active))?;
         for &e in &active {
             obs[e * d..(e + 1) * d].copy_from_slice(&batch.obs[e * d..(e + 1) * d]);
-            ret[e] += batch.reward[e];
-            len[e] += 1;
-            succ[e] |= batch.success[e];
+            let Some(p) = playing[e].as_mut() else {
+                continue;
+            };
+            p.ret += batch.reward[e];
+            p.len += 1;
+            p.success |= batch.success[e];
             let end = batch.terminated[e]
                 || batch.truncated[e]
-                || len[e] >= info.horizon
-                || (protocol.stop_at_success() && succ[e]);
+                || p.len >= info.horizon
+                || (protocol.stop_at_success() && p.success);
             if end {
-                let i = episode_of[e].map_or(0, |i| i as usize);
-                lengths[i] = len[e] as u32;
-                success[i] = succ[e];
-                returns += ret[e];
+                let m = &mut modes[usize::from(p.noise.is_some())];
+                let i = p.episode as usize;
+                m.episode_lengths[i] = p.len as u32;
+                m.episode_success[i] = p.success;
+                m.episode_returns[i] = p.ret;
                 done += 1;
-                (ret[e], len[e], succ[e]) = (0.0, 0, false);
-                start(e, &mut next, &mut obs, &mut episode_of, pool)?;
+                start(e, &mut next, &mut obs, &mut playing, pool)?;
             }
         }
     }
-    let successes = success.iter().filter(|&&s| s).count() as f64;
+    let [mut deterministic, mut stochastic] = modes;
+    deterministic.summarise();
+    stochastic.summarise();
     Ok(EvalOutcome {
         step,
         episodes,
-        success_rate: successes / f64::from(episodes),
-        mean_return: returns / f64::from(episodes),
-        mean_length: lengths.iter().map(|&l| f64::from(l)).sum::<f64>() / f64::from(episodes),
-        episode_lengths: lengths,
-        episode_success: success,
+        deterministic,
+        stochastic,
         wall_s: t0.elapsed().as_secs_f64(),
         worker_restarts: 0,
     })

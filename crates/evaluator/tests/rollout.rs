@@ -1,5 +1,6 @@
-//! The evaluation protocol on real Meta-World workers: deterministic for a seed, independent
-//! of how many environments run it, and unchanged by a Python worker that crashes mid-way.
+//! The evaluation protocol on real Meta-World workers: both modes on the same episodes,
+//! deterministic for a seed, independent of the pool's shape (workers × environments), and
+//! unchanged by a Python worker that crashes mid-way.
 #![allow(clippy::unwrap_used)]
 
 use std::sync::atomic::AtomicBool;
@@ -7,7 +8,7 @@ use std::time::Duration;
 
 use mcp_evaluator::rollout::{EvalOutcome, EvalSpec, evaluate, evaluate_resilient};
 use mcp_learner::device::inference_device;
-use mcp_learner::nets::{Activation, Policy};
+use mcp_learner::nets::{Activation, Policy, PolicyHead};
 use mcp_learner::snapshot::{Actor, make_snapshot};
 use mcp_proto::keys::Id;
 use mcp_proto::msg::{EvalProtocol, NormStats};
@@ -24,6 +25,7 @@ fn actor() -> Actor {
         &[64, 64],
         Activation::Relu,
         (-5.0, 2.0),
+        PolicyHead::TanhGaussian,
         &mut rng,
         &device,
     );
@@ -53,38 +55,61 @@ fn spec(protocol: EvalProtocol, episodes: u32, seed: u64, step: u64) -> EvalSpec
     }
 }
 
+/// Both modes of `a` and `b` played the same episodes with the same actions.
 fn same_episodes(a: &EvalOutcome, b: &EvalOutcome) {
-    assert_eq!(a.episode_lengths, b.episode_lengths);
-    assert_eq!(a.episode_success, b.episode_success);
-    assert_eq!(a.success_rate, b.success_rate);
-    assert!((a.mean_return - b.mean_return).abs() < 1e-6 * a.mean_return.abs().max(1.0));
+    for (x, y) in [
+        (&a.deterministic, &b.deterministic),
+        (&a.stochastic, &b.stochastic),
+    ] {
+        assert_eq!(x.episode_lengths, y.episode_lengths);
+        assert_eq!(x.episode_success, y.episode_success);
+        assert_eq!(x.episode_returns, y.episode_returns);
+        assert_eq!(x.success_rate, y.success_rate);
+    }
 }
 
 #[test]
-fn lire_protocol_is_deterministic_and_runs_full_episodes() {
+fn both_modes_run_full_episodes_and_do_not_depend_on_the_pool_shape() {
     let cfg = BridgeConfig::discover().unwrap();
     let actor = actor();
     let never = AtomicBool::new(false);
-    let mut pool = EnvPool::spawn(&cfg, "drawer-open", 1, 3).unwrap();
+    let mut pool = EnvPool::spawn(&cfg, "drawer-open", 1, 5).unwrap();
     let a = evaluate(
         &mut pool,
         &actor,
-        spec(EvalProtocol::Lire, 4, 11, 0),
+        spec(EvalProtocol::Lire, 4, 11, 2500),
         &never,
     )
     .unwrap();
-    // LiRE: deterministic actions, every episode runs to the 500-step horizon.
-    assert_eq!(a.episode_lengths, vec![500; 4]);
-    // The same episodes on a differently shaped pool (deterministic actions: same result).
-    let mut other = EnvPool::spawn(&cfg, "drawer-open", 2, 1).unwrap();
+    // LiRE: every episode of both modes runs to the 500-step horizon.
+    assert_eq!(a.deterministic.episode_lengths, vec![500; 4]);
+    assert_eq!(a.stochastic.episode_lengths, vec![500; 4]);
+    // Sampled actions really are other actions than the mean: the returns differ.
+    assert_ne!(
+        a.deterministic.episode_returns,
+        a.stochastic.episode_returns
+    );
+    // The same evaluation on a 2 × 3 pool: every episode of both modes identical, though
+    // the environments now step in other groups (SPEC §5: noise per episode).
+    let mut other = EnvPool::spawn(&cfg, "drawer-open", 2, 3).unwrap();
     let b = evaluate(
         &mut other,
         &actor,
-        spec(EvalProtocol::Lire, 4, 11, 0),
+        spec(EvalProtocol::Lire, 4, 11, 2500),
         &never,
     )
     .unwrap();
     same_episodes(&a, &b);
+    // Another snapshot step draws other noise (same resets: the mean-action play is equal).
+    let c = evaluate(
+        &mut other,
+        &actor,
+        spec(EvalProtocol::Lire, 4, 11, 5000),
+        &never,
+    )
+    .unwrap();
+    assert_eq!(c.deterministic, a.deterministic);
+    assert_ne!(c.stochastic.episode_returns, a.stochastic.episode_returns);
     // Aborting stops an evaluation with an error rather than a partial result.
     let abort = AtomicBool::new(true);
     assert!(

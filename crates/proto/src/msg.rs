@@ -16,17 +16,33 @@ pub enum Activation {
     Tanh,
 }
 
+/// How a policy network's outputs become an action distribution. The mean action, `tanh(μ)`,
+/// is the same for both heads; they differ in where the noise enters and where σ comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyHead {
+    /// MCP's policy (SPEC §2 step 3b): the network gives μ and a state-dependent log σ,
+    /// `a = tanh(μ + σε)`.
+    #[default]
+    TanhGaussian,
+    /// The standard IQL actor (CORL's `GaussianPolicy`), also BC's: the network gives μ, a
+    /// state-independent parameter gives log σ, `a = clip(tanh(μ) + σε, −1, 1)`.
+    TanhMeanGaussian,
+}
+
 /// The policy network's architecture: everything an evaluator needs to rebuild it from a
-/// snapshot alone. The policy is a tanh-squashed Gaussian MLP (SPEC §2 step 3b).
+/// snapshot alone.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicyArch {
     pub obs_dim: u32,
     pub act_dim: u32,
     pub hidden: Vec<u32>,
     pub activation: Activation,
-    /// Bounds applied to the network's log-std output.
+    /// Bounds applied to the log-std (the network's output or the parameter).
     pub log_std_min: f32,
     pub log_std_max: f32,
+    /// Which action distribution the outputs parameterise.
+    pub head: PolicyHead,
 }
 
 /// Dataset statistics used to z-normalise observations: `(s − mean) / std`.
@@ -89,14 +105,17 @@ impl TrainingMetrics {
     }
 }
 
-/// Evaluation protocol of SPEC §5.
+/// Episode rules of SPEC §5. Every evaluation plays each episode twice, with the mean action
+/// (deterministic) and with sampled actions (stochastic), whatever the protocol; the
+/// protocol says when an episode ends and how many are played by default. Success (the
+/// flag set at any step) counts the same under both.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum EvalProtocol {
-    /// Authors' code: 100 episodes, stochastic actions, success at the first success flag.
+    /// Authors' code: 100 episodes, each stopped at its first success flag.
     #[default]
     Authors,
-    /// LiRE: 50 episodes, deterministic actions, success anywhere in the full episode.
+    /// LiRE: 50 episodes, each run to the horizon (returns over the full episode).
     Lire,
 }
 
@@ -106,10 +125,6 @@ impl EvalProtocol {
             EvalProtocol::Authors => 100,
             EvalProtocol::Lire => 50,
         }
-    }
-
-    pub fn deterministic(self) -> bool {
-        matches!(self, EvalProtocol::Lire)
     }
 
     /// Whether an episode stops at its first success (authors) or runs to the horizon (LiRE).
@@ -151,17 +166,23 @@ pub struct EvalClaim {
     pub unix_ms: u64,
 }
 
-/// The result of evaluating one snapshot (JSON).
+/// The result of evaluating one snapshot (JSON): the same `episodes` reset seeds played with
+/// the mean action (the score: `success_rate`, `mean_return`, `episode_lengths`) and with
+/// sampled actions (`stochastic_*`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalResult {
     pub run_id: Id,
     pub step: u64,
     pub protocol: EvalProtocol,
     pub episodes: u32,
-    /// Fraction of successful episodes, in [0, 1].
+    /// Fraction of successful episodes with the mean action, in [0, 1].
     pub success_rate: f64,
     pub mean_return: f64,
     pub episode_lengths: Vec<u32>,
+    /// The same with actions sampled from the policy (noise per episode).
+    pub stochastic_success_rate: f64,
+    pub stochastic_mean_return: f64,
+    pub stochastic_episode_lengths: Vec<u32>,
     pub wall_s: f64,
     pub evaluator_id: Id,
     /// Seed of the episode resets (episode `i` resets with `seed·1_000_003 + i`).
@@ -232,8 +253,12 @@ pub struct Lease {
 pub enum TrialOutcome {
     /// Score = mean of the last 5 evaluations; curve = (step, success rate).
     Done {
+        /// Mean deterministic success of the last 5 evaluations, and its curve.
         score: f64,
         curve: Vec<(u64, f64)>,
+        /// The same score with sampled actions (0 in journals written before both were kept).
+        #[serde(default)]
+        stochastic_score: f64,
     },
     Failed {
         reason: String,
@@ -370,18 +395,33 @@ impl EvalRequest {
 
 impl EvalResult {
     pub(crate) fn validate(&self) -> Result<(), String> {
-        check((0.0..=1.0).contains(&self.success_rate), || {
-            format!("success_rate {} outside [0, 1]", self.success_rate)
-        })?;
-        finite("mean_return", self.mean_return)?;
         check(self.episodes > 0, || "zero episodes".into())?;
-        check(self.episode_lengths.len() == self.episodes as usize, || {
-            format!(
-                "{} episode lengths for {} episodes",
-                self.episode_lengths.len(),
-                self.episodes
-            )
-        })?;
+        for (name, rate, ret, lengths) in [
+            (
+                "",
+                self.success_rate,
+                self.mean_return,
+                &self.episode_lengths,
+            ),
+            (
+                "stochastic_",
+                self.stochastic_success_rate,
+                self.stochastic_mean_return,
+                &self.stochastic_episode_lengths,
+            ),
+        ] {
+            check((0.0..=1.0).contains(&rate), || {
+                format!("{name}success_rate {rate} outside [0, 1]")
+            })?;
+            finite(&format!("{name}mean_return"), ret)?;
+            check(lengths.len() == self.episodes as usize, || {
+                format!(
+                    "{} {name}episode lengths for {} episodes",
+                    lengths.len(),
+                    self.episodes
+                )
+            })?;
+        }
         check(self.wall_s.is_finite() && self.wall_s >= 0.0, || {
             format!("wall_s {}", self.wall_s)
         })
@@ -403,8 +443,13 @@ impl TrialSpec {
 impl TrialResult {
     pub(crate) fn validate(&self) -> Result<(), String> {
         match &self.outcome {
-            TrialOutcome::Done { score, curve } => {
+            TrialOutcome::Done {
+                score,
+                curve,
+                stochastic_score,
+            } => {
                 finite("score", *score)?;
+                finite("stochastic_score", *stochastic_score)?;
                 curve
                     .iter()
                     .try_for_each(|(_, v)| finite("curve value", *v))

@@ -25,6 +25,7 @@ fn snapshot() -> PolicySnapshot {
             activation: Activation::Relu,
             log_std_min: -5.0,
             log_std_max: 2.0,
+            head: PolicyHead::TanhGaussian,
         },
         norm: NormStats {
             mean: vec![0.0, 1.0, 2.0],
@@ -45,6 +46,9 @@ fn eval_result() -> EvalResult {
         success_rate: 0.5,
         mean_return: 1234.5,
         episode_lengths: vec![500, 120],
+        stochastic_success_rate: 0.0,
+        stochastic_mean_return: 0.0,
+        stochastic_episode_lengths: vec![500, 120],
         wall_s: 3.0,
         evaluator_id: id("eval-0"),
         seed: 7,

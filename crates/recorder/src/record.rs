@@ -83,7 +83,13 @@ struct RunFiles {
     plotted_complete: bool,
 }
 
-const CSV_HEADER: &str = "step,success_rate,mean_return,mean_length,episodes,protocol,seed,evaluator_id,wall_s,snapshot_unix_ms,started_unix_ms";
+/// `success_rate`, `mean_return`, `mean_length`: the mean action (the score); `stochastic_*`:
+/// sampled actions on the same episodes.
+const CSV_HEADER: &str = "step,success_rate,mean_return,mean_length,stochastic_success_rate,stochastic_mean_return,stochastic_mean_length,episodes,protocol,seed,evaluator_id,wall_s,snapshot_unix_ms,started_unix_ms";
+
+fn mean_length(lengths: &[u32]) -> f64 {
+    lengths.iter().map(|&l| f64::from(l)).sum::<f64>() / lengths.len().max(1) as f64
+}
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RecorderError + '_ {
     move |source| RecorderError::Io {
@@ -146,16 +152,17 @@ impl RunFiles {
         let jsonl = self.dir.join("evals.jsonl");
         self.evals_jsonl.write_all(json).map_err(io(&jsonl))?;
         self.evals_jsonl.write_all(b"\n").map_err(io(&jsonl))?;
-        let mean_len = r.episode_lengths.iter().map(|&l| f64::from(l)).sum::<f64>()
-            / r.episode_lengths.len().max(1) as f64;
         let csv = self.dir.join("evals.csv");
         writeln!(
             self.evals_csv,
-            "{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.step,
             r.success_rate,
             r.mean_return,
-            mean_len,
+            mean_length(&r.episode_lengths),
+            r.stochastic_success_rate,
+            r.stochastic_mean_return,
+            mean_length(&r.stochastic_episode_lengths),
             r.episodes,
             serde_json::to_value(r.protocol)
                 .ok()
@@ -189,10 +196,16 @@ pub fn plot_run(dir: &Path, run: &Id, view: &RunView) -> Result<PathBuf> {
     learning_curves(
         &path,
         &title,
-        &[Series {
-            label: run.to_string(),
-            points: view.curve(),
-        }],
+        &[
+            Series {
+                label: "deterministic (mean action)".into(),
+                points: view.curve(),
+            },
+            Series {
+                label: "stochastic (sampled actions)".into(),
+                points: view.stochastic_curve(),
+            },
+        ],
     )?;
     Ok(path)
 }
@@ -350,8 +363,9 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
             if complete && !f.plotted_complete {
                 f.plotted_complete = true;
                 println!(
-                    "run {run} complete: score {:.1} % (mean of the last 5 of {} evaluations); plot {}",
+                    "run {run} complete: score {:.1} % deterministic, {:.1} % stochastic (mean of the last 5 of {} evaluations); plot {}",
                     100.0 * view.score(5).unwrap_or(0.0),
+                    100.0 * view.stochastic_score(5).unwrap_or(0.0),
                     view.evals.len(),
                     path.display()
                 );

@@ -38,11 +38,19 @@ impl RunView {
         }
     }
 
-    /// (step, success rate) in step order.
+    /// (step, deterministic success rate) in step order.
     pub fn curve(&self) -> Vec<(u64, f64)> {
         self.evals
             .iter()
             .map(|(s, r)| (*s, r.success_rate))
+            .collect()
+    }
+
+    /// (step, stochastic success rate) in step order.
+    pub fn stochastic_curve(&self) -> Vec<(u64, f64)> {
+        self.evals
+            .iter()
+            .map(|(s, r)| (*s, r.stochastic_success_rate))
             .collect()
     }
 
@@ -56,15 +64,18 @@ impl RunView {
             .max_by(|a, b| a.success_rate.total_cmp(&b.success_rate))
     }
 
-    /// SPEC §5: the mean success of the last `k` evaluations.
+    /// SPEC §5: the mean deterministic success of the last `k` evaluations.
     pub fn score(&self, k: usize) -> Option<f64> {
-        let last: Vec<f64> = self
-            .evals
-            .values()
-            .rev()
-            .take(k)
-            .map(|r| r.success_rate)
-            .collect();
+        self.last_mean(k, |r| r.success_rate)
+    }
+
+    /// The same for the stochastic success.
+    pub fn stochastic_score(&self, k: usize) -> Option<f64> {
+        self.last_mean(k, |r| r.stochastic_success_rate)
+    }
+
+    fn last_mean(&self, k: usize, rate: impl Fn(&EvalResult) -> f64) -> Option<f64> {
+        let last: Vec<f64> = self.evals.values().rev().take(k).map(rate).collect();
         (!last.is_empty()).then(|| last.iter().sum::<f64>() / last.len() as f64)
     }
 
@@ -132,6 +143,9 @@ mod tests {
             success_rate: rate,
             mean_return: 0.0,
             episode_lengths: vec![1],
+            stochastic_success_rate: rate / 2.0,
+            stochastic_mean_return: 0.0,
+            stochastic_episode_lengths: vec![1],
             wall_s: 0.0,
             evaluator_id: id(by),
             seed: 0,

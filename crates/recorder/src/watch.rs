@@ -95,8 +95,8 @@ pub fn table(
 ) -> Vec<String> {
     let mut lines: Vec<String> = sweeps.values().map(sweep_line).collect();
     lines.push(format!(
-        "{:<28} {:<12} {:>15} {:>8} {:>6} {:>8} {:>8}  {}",
-        "run", "phase", "step", "steps/s", "evals", "latest", "best", "losses"
+        "{:<28} {:<12} {:>15} {:>8} {:>6} {:>16} {:>8}  {}",
+        "run", "phase", "step", "steps/s", "evals", "latest det (sto)", "best det", "losses"
     ));
     for (id, v) in &views.runs {
         let (phase, step, sps, vals) = match &v.metrics {
@@ -113,7 +113,12 @@ pub fn table(
             None => ("?".into(), "?".into(), "-".into(), String::new()),
         };
         let latest = v.latest().map_or("-".into(), |r| {
-            format!("{}@{}", pct(r.success_rate), r.step)
+            format!(
+                "{} ({})@{}",
+                pct(r.success_rate),
+                pct(r.stochastic_success_rate),
+                r.step
+            )
         });
         let best = v.best().map_or("-".into(), |r| pct(r.success_rate));
         let evals = match v.missing_evals() {
@@ -121,7 +126,7 @@ pub fn table(
             None => v.evals.len().to_string(),
         };
         lines.push(format!(
-            "{:<28} {:<12} {:>15} {:>8} {:>6} {:>8} {:>8}  {}",
+            "{:<28} {:<12} {:>15} {:>8} {:>6} {:>16} {:>8}  {}",
             id.as_str(),
             phase,
             step,
@@ -144,11 +149,13 @@ pub fn table(
 fn one_line(ev: &Event) -> Option<String> {
     match ev {
         Event::Eval(r, _) => Some(format!(
-            "{} step {:>7}: success {:>6} (return {:.1}, {} episodes, by {})",
+            "{} step {:>7}: success {:>6} deterministic, {:>6} stochastic (return {:.1} / {:.1}, {} episodes, by {})",
             r.run_id,
             r.step,
             pct(r.success_rate),
+            pct(r.stochastic_success_rate),
             r.mean_return,
+            r.stochastic_mean_return,
             r.episodes,
             r.evaluator_id
         )),

@@ -359,7 +359,10 @@ fn reply_bin<T: mcp_proto::Message>(q: &Query, key: &str, msg: &T) {
 /// every configuration (`curves.png`, plus `curves-<field>.png` per sensitivity row).
 pub fn write_results(dir: &Path, state: &SweepState, varying: &[String]) -> Result<()> {
     let results = per_config(state);
-    let mut md = format!("# Sweep {}\n\n", state.sweep);
+    let mut md = format!(
+        "# Sweep {}\n\nCells: deterministic success (mean action), %, mean ± std over seeds of each trial's mean of its last 5 evaluations; stochastic success is in results.json (`stochastic_mean`).\n\n",
+        state.sweep
+    );
     let non_task = varying.iter().filter(|f| *f != "task").count();
     let compares_algorithms = varying.len() > 1 && varying.iter().any(|f| f == "algorithm");
     let table = match varying {

@@ -15,8 +15,10 @@ use crate::state::{Status, SweepState};
 #[derive(Debug, Clone, PartialEq)]
 pub struct ConfigResult {
     pub params: BTreeMap<String, ParamValue>,
-    /// (seed, score) of its finished trials.
+    /// (seed, score) of its finished trials: deterministic success (SPEC §5).
     pub scores: Vec<(u64, f64)>,
+    /// The same trials' stochastic success, in the same order.
+    pub stochastic_scores: Vec<f64>,
     /// (seed, curve) of its finished trials: (step, success rate) per evaluation.
     pub curves: Vec<(u64, Vec<(u64, f64)>)>,
     pub failed: usize,
@@ -26,13 +28,12 @@ pub struct ConfigResult {
 impl ConfigResult {
     /// Mean and (population) standard deviation of the scores, as the paper reports them.
     pub fn mean_std(&self) -> Option<(f64, f64)> {
-        if self.scores.is_empty() {
-            return None;
-        }
-        let n = self.scores.len() as f64;
-        let m = self.scores.iter().map(|s| s.1).sum::<f64>() / n;
-        let v = self.scores.iter().map(|s| (s.1 - m).powi(2)).sum::<f64>() / n;
-        Some((m, v.sqrt()))
+        mean_std(self.scores.iter().map(|s| s.1))
+    }
+
+    /// The same for the stochastic scores.
+    pub fn stochastic_mean_std(&self) -> Option<(f64, f64)> {
+        mean_std(self.stochastic_scores.iter().copied())
     }
 
     /// The mean curve over seeds, at the steps every finished trial evaluated.
@@ -63,6 +64,17 @@ impl ConfigResult {
     }
 }
 
+/// Mean and population standard deviation, `None` for no values.
+fn mean_std(xs: impl Iterator<Item = f64> + Clone) -> Option<(f64, f64)> {
+    let n = xs.clone().count() as f64;
+    if n == 0.0 {
+        return None;
+    }
+    let m = xs.clone().sum::<f64>() / n;
+    let v = xs.map(|x| (x - m).powi(2)).sum::<f64>() / n;
+    Some((m, v.sqrt()))
+}
+
 /// Groups the trials of `state` by configuration, in the sweep's order.
 pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
     let mut out: Vec<ConfigResult> = Vec::new();
@@ -76,6 +88,7 @@ pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
                 out.push(ConfigResult {
                     params: t.spec.params.clone(),
                     scores: Vec::new(),
+                    stochastic_scores: Vec::new(),
                     curves: Vec::new(),
                     failed: 0,
                     unfinished: 0,
@@ -85,8 +98,14 @@ pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
         };
         let c = &mut out[idx];
         match &t.status {
-            Status::Done { score, curve, .. } => {
+            Status::Done {
+                score,
+                curve,
+                stochastic_score,
+                ..
+            } => {
                 c.scores.push((t.spec.seed, *score));
+                c.stochastic_scores.push(*stochastic_score);
                 c.curves.push((t.spec.seed, curve.clone()));
             }
             Status::Failed { .. } => c.failed += 1,
@@ -246,14 +265,18 @@ pub fn sensitivity_json(results: &[ConfigResult], varying: &[String]) -> serde_j
     json!({ "fixed": fixed_params(results), "entries": entries })
 }
 
-/// A configuration's mean, std, seeds, scores and failed / unfinished counts.
+/// A configuration's mean, std, seeds, scores (deterministic; `stochastic_*` beside them) and
+/// failed / unfinished counts.
 fn scores_entry(c: &ConfigResult) -> serde_json::Map<String, serde_json::Value> {
-    let (mean, std) = c
-        .mean_std()
-        .map_or((None, None), |(m, s)| (Some(m), Some(s)));
+    let split = |ms: Option<(f64, f64)>| ms.map_or((None, None), |(m, s)| (Some(m), Some(s)));
+    let (mean, std) = split(c.mean_std());
+    let (s_mean, s_std) = split(c.stochastic_mean_std());
     let mut e = serde_json::Map::new();
     e.insert("mean".into(), json!(mean));
     e.insert("std".into(), json!(std));
+    e.insert("stochastic_mean".into(), json!(s_mean));
+    e.insert("stochastic_std".into(), json!(s_std));
+    e.insert("stochastic_scores".into(), json!(c.stochastic_scores));
     e.insert(
         "seeds".into(),
         json!(c.scores.iter().map(|s| s.0).collect::<Vec<_>>()),
@@ -477,21 +500,26 @@ pub fn trials_csv(state: &SweepState) -> String {
 
 /// Everything as JSON: per configuration its parameters, mean, std, seeds and scores.
 pub fn results_json(results: &[ConfigResult]) -> serde_json::Value {
-    json!(results
-        .iter()
-        .map(|c| {
-            let (mean, std) = c.mean_std().map_or((None, None), |(m, s)| (Some(m), Some(s)));
-            json!({
-                "params": c.params.iter().map(|(k, v)| (k.clone(), value_text(v))).collect::<BTreeMap<_, _>>(),
-                "mean": mean,
-                "std": std,
-                "seeds": c.scores.len(),
-                "scores": c.scores,
-                "failed": c.failed,
-                "unfinished": c.unfinished,
+    json!(
+        results
+            .iter()
+            .map(|c| {
+                let mut e = scores_entry(c);
+                e.insert(
+                    "params".into(),
+                    json!(
+                        c.params
+                            .iter()
+                            .map(|(k, v)| (k.clone(), value_text(v)))
+                            .collect::<BTreeMap<_, _>>()
+                    ),
+                );
+                e.insert("seeds".into(), json!(c.scores.len()));
+                e.insert("scores".into(), json!(c.scores));
+                serde_json::Value::Object(e)
             })
-        })
-        .collect::<Vec<_>>())
+            .collect::<Vec<_>>()
+    )
 }
 
 #[cfg(test)]
@@ -550,6 +578,7 @@ task = "lever-pull"
                     worker: w.clone(),
                     score,
                     curve,
+                    stochastic_score: score / 2.0,
                 },
                 None => Event::Failed {
                     trial: tid.clone(),

@@ -57,6 +57,9 @@ pub enum Event {
         worker: Id,
         score: f64,
         curve: Vec<(u64, f64)>,
+        /// Journals written before stochastic success was kept read as 0.
+        #[serde(default)]
+        stochastic_score: f64,
     },
     /// Out of attempts.
     Failed {
@@ -78,6 +81,7 @@ pub enum Status {
         worker: Id,
         score: f64,
         curve: Vec<(u64, f64)>,
+        stochastic_score: f64,
     },
     Failed {
         reason: String,
@@ -216,12 +220,14 @@ impl SweepState {
                 worker,
                 score,
                 curve,
+                stochastic_score,
             } => {
                 let t = self.held(trial, lease_id, "result")?;
                 t.status = Status::Done {
                     worker: worker.clone(),
                     score: *score,
                     curve: curve.clone(),
+                    stochastic_score: *stochastic_score,
                 };
                 Ok(())
             }
@@ -334,12 +340,17 @@ impl SweepState {
             ));
         }
         Ok(match &r.outcome {
-            TrialOutcome::Done { score, curve } => Event::Done {
+            TrialOutcome::Done {
+                score,
+                curve,
+                stochastic_score,
+            } => Event::Done {
                 trial: r.trial_id.clone(),
                 lease_id: r.lease_id.clone(),
                 worker: r.worker_id.clone(),
                 score: *score,
                 curve: curve.clone(),
+                stochastic_score: *stochastic_score,
             },
             TrialOutcome::Failed { reason } => self.end_attempt(
                 &r.trial_id,
@@ -592,6 +603,7 @@ mod tests {
             outcome: TrialOutcome::Done {
                 score,
                 curve: vec![(0, score)],
+                stochastic_score: score / 2.0,
             },
         }
     }

@@ -434,6 +434,7 @@ fn run_trial(
             break Some(TrialOutcome::Done {
                 score: v.score(5).unwrap_or(0.0),
                 curve: v.curve(),
+                stochastic_score: v.stochastic_score(5).unwrap_or(0.0),
             });
         }
         if v.is_done_training() {
