@@ -114,5 +114,5 @@ fn every_baseline_trains_resumes_and_evaluates_through_the_cli() {
         !o.status.success() && err.contains("unknown algorithm `ppo`"),
         "{err}"
     );
-    assert!(err.contains("oracle, mr, ipl, pt, mcp-no-e1"), "{err}");
+    assert!(err.contains("oracle, mr, ipl, pt, bc, mcp-no-e1"), "{err}");
 }

@@ -42,8 +42,9 @@ pub struct TrainArgs {
     /// Override one config field, e.g. `--set mcp.lambda1=3` (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// The learner: mcp (default), a Table 2 baseline (oracle, mr, ipl, pt) or an MCP
-    /// ablation of Figure 2a (mcp-no-e1, mcp-no-e2, mcp-no-relative, mcp-value).
+    /// The learner: mcp (default), a Table 2 baseline (oracle, mr, ipl, pt), bc (the
+    /// yardstick) or an MCP ablation of Figure 2a (mcp-no-e1, mcp-no-e2, mcp-no-relative,
+    /// mcp-value).
     #[arg(long)]
     pub algorithm: Option<String>,
     /// Shorthands for `--set seed=N` and the steps of the run's algorithm
@@ -411,7 +412,8 @@ pub struct BcArgs {
     pub snapshot_every: u64,
 }
 
-/// `mcp bc`: behaviour cloning with MCP's policy net, snapshots for `mcp eval`.
+/// `mcp bc`: behaviour cloning with IQL's actor (`--algorithm bc` without preferences),
+/// snapshots for `mcp eval`.
 pub fn bc(a: BcArgs) -> Result<()> {
     let targs = TrainArgs {
         data: a.data.clone(),

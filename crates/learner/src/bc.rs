@@ -1,20 +1,22 @@
-//! Behaviour cloning with MCP's policy network — the yardstick a dataset must beat to tell
-//! methods apart (SPEC §4: if BC already solves it, the data cannot separate MCP from others).
+//! Behaviour cloning — the yardstick a dataset must beat to tell methods apart (SPEC §4: if BC
+//! already solves it, the data cannot separate MCP from others).
 //!
-//! Loss: mean‖tanh(μ(s)) − a‖² over dataset (s, a), Adam.
+//! BC is IQL's policy extraction with every advantage weight 1 ([`Algorithm::Bc`]): the same
+//! actor (N(tanh μ(s), σ²), σ state-independent and trained), the same loss on the dataset
+//! actions' log-likelihood, the same learning-rate schedule. So Oracle − BC on one dataset is
+//! what the advantage weighting, and nothing else, adds.
 
-use crate::config::LearnerConfig;
-use crate::data::{TrainData, sample_indices};
-use crate::error::{Result, finite};
-use crate::mcp::stream;
-use crate::nets::{Policy, scalar, tensor2};
+use crate::config::{Algorithm, LearnerConfig};
+use crate::data::TrainData;
+use crate::error::Result;
+use crate::iql::{Iql, QObjective};
+use crate::nets::Policy;
 use crate::progress::Progress;
-use burn::optim::{AdamConfig, GradientsParams};
-use burn::tensor::{Device, activation};
+use burn::tensor::Device;
 
-/// Train a policy by behaviour cloning for `steps` Adam steps (learning rate `lr`) of
-/// `cfg.mcp.batch` transitions; `on_snapshot(step, policy)` runs every `every` steps and at
-/// the end.
+/// Train a policy by behaviour cloning for `steps` steps of `cfg.iql.batch` transitions at
+/// learning rate `lr` (annealed as `cfg.iql.actor_cosine` says); `on_snapshot(step, policy)`
+/// runs every `every` steps and at the end.
 #[allow(clippy::too_many_arguments)]
 pub fn behaviour_cloning(
     cfg: &LearnerConfig,
@@ -26,37 +28,22 @@ pub fn behaviour_cloning(
     progress: &mut dyn Progress,
     on_snapshot: &mut dyn FnMut(u64, &Policy) -> Result<()>,
 ) -> Result<Policy> {
-    let m = &cfg.mcp;
-    let mut rng = stream(cfg.seed, 4);
-    let mut policy = Policy::new(
-        data.obs_dim,
-        data.act_dim,
-        &m.policy_hidden,
-        m.policy_activation,
-        (m.log_std_min, m.log_std_max),
-        &mut rng,
-        device,
-    );
-    let mut optim = AdamConfig::new().with_epsilon(m.adam_eps as f32).init();
-    for step in 0..steps {
-        let idx = sample_indices(data.n, m.batch, &mut rng);
-        let s = tensor2(data.gather_obs(&idx), m.batch, data.obs_dim, device);
-        let a = tensor2(data.gather_act(&idx), m.batch, data.act_dim, device);
-        let (mean, _) = policy.forward(s);
-        let loss = (activation::tanh(mean) - a)
-            .powi_scalar(2)
-            .sum_dim(1)
-            .mean();
-        let value = finite(step, "bc_loss", scalar(loss.clone()))?;
-        let grads = GradientsParams::from_grads(loss.backward(), &policy);
-        policy = optim.step(lr, policy, grads);
-        if step.is_multiple_of(200) || step + 1 == steps {
-            progress.update("bc", step + 1, steps, &format!("loss {value:.4}"));
+    let mut cfg = cfg.clone();
+    cfg.algorithm = Algorithm::Bc;
+    cfg.iql.steps = steps;
+    cfg.iql.lr = lr;
+    let mut run = Iql::new(cfg, data.clone(), QObjective::Clone, device.clone())?;
+    while run.step_count() < steps {
+        let m = run.train_step()?;
+        let step = m.step;
+        if step.is_multiple_of(200) || step == steps {
+            let loss = m.values.get("pi_loss").copied().unwrap_or(f64::NAN);
+            progress.update("bc", step, steps, &format!("loss {loss:.4}"));
         }
-        if (step + 1).is_multiple_of(every.max(1)) || step + 1 == steps {
-            on_snapshot(step + 1, &policy)?;
+        if step.is_multiple_of(every.max(1)) || step == steps {
+            on_snapshot(step, run.policy())?;
         }
     }
     progress.finish("bc");
-    Ok(policy)
+    Ok(run.policy().clone())
 }

@@ -369,7 +369,7 @@ impl crate::iql::Iql {
             pi_optim: optim_bytes(&self.pi_optim)?,
             rewards: match &self.objective {
                 crate::iql::QObjective::Rewards(r) => Some(r.clone()),
-                crate::iql::QObjective::Preferences => None,
+                crate::iql::QObjective::Preferences | crate::iql::QObjective::Clone => None,
             },
         };
         let bytes = bincode::serde::encode_to_vec(&file, bin()).map_err(|e| ckpt_err(path, e))?;
@@ -387,9 +387,10 @@ impl crate::iql::Iql {
             f.loop_state.header()
         })?;
         same_config(&file.loop_state.config, &cfg, path)?;
-        let objective = match file.rewards {
-            Some(r) => crate::iql::QObjective::Rewards(r),
-            None => crate::iql::QObjective::Preferences,
+        let objective = match (file.rewards, cfg.algorithm) {
+            (Some(r), _) => crate::iql::QObjective::Rewards(r),
+            (None, crate::config::Algorithm::Bc) => crate::iql::QObjective::Clone,
+            (None, _) => crate::iql::QObjective::Preferences,
         };
         let mut t = crate::iql::Iql::new(cfg, data, objective, device.clone())?;
         let inner = device.inner();

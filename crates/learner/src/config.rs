@@ -43,6 +43,9 @@ pub enum Algorithm {
     Ipl,
     /// A preference-transformer reward model relabels the data, then IQL.
     Pt,
+    /// Behaviour cloning: IQL's actor fitted to the data by maximum likelihood (every AWR
+    /// weight 1), the yardstick a dataset must separate from Oracle.
+    Bc,
 }
 
 impl Algorithm {
@@ -54,6 +57,7 @@ impl Algorithm {
             Self::Mr => "mr",
             Self::Ipl => "ipl",
             Self::Pt => "pt",
+            Self::Bc => "bc",
         }
     }
 
@@ -75,6 +79,7 @@ pub const ALGORITHM_PRESETS: &[(&str, &[&str])] = &[
     ("mr", &["algorithm=mr"]),
     ("ipl", &["algorithm=ipl"]),
     ("pt", &["algorithm=pt"]),
+    ("bc", &["algorithm=bc"]),
     // Figure 2a: no reward deviation term E1 …
     ("mcp-no-e1", &["algorithm=mcp", "mcp.lambda1=0.0"]),
     // … no dynamics deviation term E2 …
@@ -120,8 +125,12 @@ pub struct IqlConfig {
     pub expectile: f64,
     /// Cap on the advantage weights (IQL's 100).
     pub max_weight: f64,
+    /// Bounds of the actor's state-independent log σ.
     pub log_std_min: f32,
     pub log_std_max: f32,
+    /// Anneal the actor's learning rate from `lr` to 0 over `steps` on a cosine (as the
+    /// standard implementations do); `false`: constant.
+    pub actor_cosine: bool,
 }
 
 impl Default for IqlConfig {
@@ -139,6 +148,7 @@ impl Default for IqlConfig {
             max_weight: 100.0,
             log_std_min: -5.0,
             log_std_max: 2.0,
+            actor_cosine: true,
         }
     }
 }
@@ -361,6 +371,11 @@ pub struct McpConfig {
     pub e2: E2Kind,
     /// Keep the −R_sub term (false: the "no relative performance" ablation).
     pub relative: bool,
+    /// Compare per-step means, R_eval/l − R_sub/h, instead of the sums. With l ≠ h (3 and 5
+    /// by default) the sums are not invariant to a constant shift of r: raising r by c lowers
+    /// the loss by (h − l)·c, a direction E1 (differences of equal-length segments) cannot
+    /// see, and Bradley–Terry rewards are only identified up to that constant.
+    pub relative_per_step: bool,
     pub policy_grad: PolicyGrad,
     pub planner: Planner,
     /// β_KL, π_old refresh period, and decay.
@@ -379,6 +394,10 @@ pub struct McpConfig {
     /// Adam ε (PyTorch's 1e-8; burn's own default is 1e-5).
     pub adam_eps: f64,
     pub output: OutputPolicy,
+    /// Whether the conservative update (a) may move P's log-variance soft bounds. They are a
+    /// device of the MLE fit (trained there with their 0.01 penalty); (a) has no such
+    /// penalty, so when trainable the adversary can widen P's noise at will.
+    pub adversary_logvar_bounds: bool,
 }
 
 impl Default for McpConfig {
@@ -399,6 +418,7 @@ impl Default for McpConfig {
             e1_pairs: E1Pairs::Random,
             e2: E2Kind::Kl,
             relative: true,
+            relative_per_step: false,
             policy_grad: PolicyGrad::Reparam,
             planner: Planner::Model,
             kl_coef: 1.0,
@@ -414,6 +434,7 @@ impl Default for McpConfig {
             target_tau: 0.005,
             adam_eps: 1e-8,
             output: OutputPolicy::Last,
+            adversary_logvar_bounds: true,
         }
     }
 }

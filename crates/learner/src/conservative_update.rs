@@ -142,14 +142,20 @@ impl Mcp {
             }
         };
 
-        // (iv) loss = mean R_eval − mean R_sub + λ1·E1 + λ2·E2, one Adam step on (r, P).
+        // (iv) loss = mean R_eval − mean R_sub + λ1·E1 + λ2·E2, one Adam step on (r, P);
+        // with `relative_per_step` the returns are compared per step (R_eval/l − R_sub/h).
         let r_eval_mean = r_eval.mean();
         let r_sub_mean = r_sub.mean();
-        let mut loss = r_eval_mean.clone()
+        let (per_eval, per_sub) = if m.relative_per_step {
+            (1.0 / l as f64, 1.0 / h as f64)
+        } else {
+            (1.0, 1.0)
+        };
+        let mut loss = r_eval_mean.clone().mul_scalar(per_eval)
             + e1.clone().mul_scalar(m.lambda1)
             + e2.clone().mul_scalar(m.lambda2);
         if m.relative {
-            loss = loss - r_sub_mean.clone();
+            loss = loss - r_sub_mean.clone().mul_scalar(per_sub);
         }
         let step = self.step;
         let mut out = BTreeMap::new();

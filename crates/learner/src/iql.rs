@@ -1,19 +1,26 @@
 //! IQL (Kostrikov et al., 2021), the offline RL under the Oracle, MR and PT baselines, and
 //! IPL's preference objective for Q (Hejna & Sadigh, 2023), which keeps IQL's V and π.
 //!
-//! One gradient step, in IQL's order, each in a function of its own:
+//! One gradient step, in the order of the standard implementation (CORL's `iql.py`), each in a
+//! function of its own:
 //! - [`Iql::value_update`]: V(s) ← the τ-expectile of Q̄(s, a) = min_k Q̄_k(s, a) (target nets);
-//! - [`Iql::policy_update`]: π by advantage-weighted regression, weights min(exp(β(Q̄ − V)), 100);
-//! - [`Iql::q_update`]: Q by TD to r + γ(1 − d)V(s') for Oracle, MR and PT; for IPL by the
-//!   Bradley–Terry loss of the preferences on the implied rewards r_Q = Q(s, a) − γ(1 − d)V(s')
-//!   (the inverse Bellman operator) plus λ·E[r_Q²];
+//! - [`Iql::q_update`]: Q by TD to r + γ(1 − d)V(s') (V before this step's update) for
+//!   Oracle, MR and PT; for IPL by the Bradley–Terry loss of the preferences on the implied
+//!   rewards r_Q = Q(s, a) − γ(1 − d)V(s') (the inverse Bellman operator) plus λ·E[r_Q²];
+//! - [`Iql::policy_update`]: π by advantage-weighted regression, weights min(exp(β(Q̄ − V)), 100),
+//!   on log π(a|s) of the dataset action itself; π is the standard IQL actor
+//!   ([`PolicyHead::TanhMeanGaussian`]: N(tanh μ(s), σ²) with a state-independent σ), its
+//!   learning rate on a cosine schedule over the run;
 //! - the target Q̄ ← τ_t Q + (1 − τ_t) Q̄.
+//!
+//! BC is the same policy extraction with every weight 1 (no V, no Q): the yardstick that
+//! isolates what the advantage weighting adds.
 
 use crate::config::{Algorithm, LearnerConfig};
 use crate::data::{TrainData, sample_from, sample_indices};
 use crate::error::{LearnerError, Result, finite};
 use crate::mcp::{StepMetrics, adam, stream};
-use crate::nets::{Activation, EnsMlp, Policy, scalar, tensor2};
+use crate::nets::{Activation, EnsMlp, Policy, PolicyHead, scalar, tensor2};
 use crate::policy_update::soft_update;
 use crate::progress::Progress;
 use crate::pt::train_pt;
@@ -25,9 +32,6 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
 
-/// Dataset actions are squashed by tanh in π; their pre-images are taken inside (−1, 1).
-const ACTION_CLIP: f32 = 1.0 - 1e-4;
-
 /// What Q is fitted to.
 #[derive(Debug, Clone, PartialEq)]
 pub enum QObjective {
@@ -35,6 +39,8 @@ pub enum QObjective {
     Rewards(Vec<f32>),
     /// IPL: the preferences, through the implied rewards.
     Preferences,
+    /// BC: no Q at all; π clones the data.
+    Clone,
 }
 
 /// Rewards min-max normalised to [0, 1] (SPEC §3). Constant rewards are an error: they
@@ -95,6 +101,7 @@ pub fn objective(
             )
         }
         Algorithm::Ipl => (QObjective::Preferences, None),
+        Algorithm::Bc => (QObjective::Clone, None),
     })
 }
 
@@ -108,6 +115,18 @@ pub fn expectile_loss(diff: Tensor<1>, tau: f64) -> Tensor<1> {
 /// The advantage weights of IQL's policy extraction: min(exp(β·A), cap).
 pub fn awr_weights(adv: Tensor<1>, beta: f64, cap: f64) -> Tensor<1> {
     adv.mul_scalar(beta).exp().clamp_max(cap)
+}
+
+/// The AWR loss −E[w · log π(a|s)] (IQL's policy extraction; BC when every w = 1).
+pub fn awr_loss(weights: Tensor<1>, log_prob: Tensor<1>) -> Tensor<1> {
+    (weights * log_prob).mean().neg()
+}
+
+/// The actor's learning rate at `step` of `total`: cosine annealing from `lr` to 0
+/// (PyTorch's `CosineAnnealingLR` with `T_max = total`, as CORL's IQL).
+pub fn cosine_lr(lr: f64, step: u64, total: u64) -> f64 {
+    let t = step.min(total) as f64 / total.max(1) as f64;
+    lr * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
 }
 
 /// The network sizes and coefficients of one run (IPL has its own).
@@ -128,8 +147,6 @@ pub struct Iql {
     pub(crate) step: u64,
     pub(crate) objective: QObjective,
     params: Params,
-    /// atanh of the clipped dataset actions: the pre-tanh targets of π's log-likelihood.
-    act_u: Vec<f32>,
     /// Twin Q (2 members), its target copy (inference device), V and π.
     pub(crate) q: EnsMlp,
     pub(crate) q_target: EnsMlp,
@@ -162,7 +179,7 @@ impl Iql {
         let algorithm = cfg.algorithm;
         if algorithm == Algorithm::Mcp {
             return Err(LearnerError::Config(
-                "IQL runs the baselines (oracle, mr, ipl, pt), not mcp".into(),
+                "IQL runs the baselines (oracle, mr, ipl, pt) and bc, not mcp".into(),
             ));
         }
         if let QObjective::Rewards(r) = &objective
@@ -200,14 +217,10 @@ impl Iql {
             &params.hidden,
             Activation::Relu,
             (c.log_std_min, c.log_std_max),
+            PolicyHead::TanhMeanGaussian,
             &mut init,
             &device,
         );
-        let act_u = data
-            .act
-            .iter()
-            .map(|a| a.clamp(-ACTION_CLIP, ACTION_CLIP).atanh())
-            .collect();
         let pref_pairs = (0..data.pref_idx0.len()).collect();
         if algorithm == Algorithm::Ipl && cfg.ipl.subsample > data.segment_len {
             return Err(LearnerError::Config(format!(
@@ -226,7 +239,6 @@ impl Iql {
             pi_optim: adam(eps),
             rng: stream(cfg.seed, 11),
             step: 0,
-            act_u,
             pref_pairs,
             params,
             objective,
@@ -257,18 +269,31 @@ impl Iql {
         self.algorithm
     }
 
-    /// One IQL step: V, then π, then Q, then the target Q.
+    /// One IQL step: V, then Q (to V as it was before the step), then π, then the target Q.
+    /// BC runs only the policy extraction, with every weight 1.
     pub fn train_step(&mut self) -> Result<StepMetrics> {
         let b = self.cfg.iql.batch;
         let idx = sample_indices(self.data.n, b, &mut self.rng);
         let batch = Batch::gather(&self.data, &idx, &self.device);
         let mut values = BTreeMap::new();
-        let (v_loss, q_bar, v_old) = self.value_update(&batch)?;
-        values.insert("v_loss".to_string(), v_loss);
-        values.insert("q_mean".to_string(), scalar(q_bar.clone().mean()));
-        values.extend(self.policy_update(&batch, &idx, q_bar - v_old)?);
-        values.extend(self.q_update(&batch)?);
-        self.q_target = soft_update(&self.q_target, &self.q.valid(), self.cfg.iql.target_tau);
+        let weights = if self.objective == QObjective::Clone {
+            Tensor::ones([b], &self.device.clone().inner())
+        } else {
+            // CORL's order: V(s') for the TD target is read before V's update.
+            let next_v =
+                matches!(self.objective, QObjective::Rewards(_)).then(|| self.next_value(&batch));
+            let (v_loss, q_bar, v_old) = self.value_update(&batch)?;
+            values.insert("v_loss".to_string(), v_loss);
+            values.insert("q_mean".to_string(), scalar(q_bar.clone().mean()));
+            values.extend(self.q_update(&batch, next_v)?);
+            let adv = q_bar - v_old;
+            values.insert("adv_mean".to_string(), scalar(adv.clone().mean()));
+            awr_weights(adv, self.params.beta, self.cfg.iql.max_weight)
+        };
+        values.extend(self.policy_update(&batch, weights)?);
+        if self.objective != QObjective::Clone {
+            self.q_target = soft_update(&self.q_target, &self.q.valid(), self.cfg.iql.target_tau);
+        }
         self.step += 1;
         Ok(StepMetrics {
             step: self.step,
@@ -303,51 +328,56 @@ impl Iql {
         Ok((value, q_bar, v_old))
     }
 
-    /// π ← argmax E[min(exp(β(Q̄ − V)), cap) · log π(a|s)] over the batch's dataset actions.
+    /// π ← argmax E[w · log π(a|s)] over the batch's dataset actions a, with the AWR weights
+    /// w = min(exp(β(Q̄ − V)), cap) (all 1 for BC); the learning rate follows
+    /// [`cosine_lr`] when `iql.actor_cosine` is set.
     pub fn policy_update(
         &mut self,
         batch: &Batch,
-        idx: &[usize],
-        adv: Tensor<1>,
+        weights: Tensor<1>,
     ) -> Result<BTreeMap<String, f64>> {
-        let (b, a) = (batch.len, self.data.act_dim);
-        let w = awr_weights(adv.clone(), self.params.beta, self.cfg.iql.max_weight);
-        let u: Vec<f32> = idx
-            .iter()
-            .flat_map(|&i| self.act_u[i * a..(i + 1) * a].iter().copied())
-            .collect();
-        let u = tensor2(u, b, a, &self.device);
-        let (mean, log_std) = self.policy.forward(batch.s.clone());
-        // log N(u; μ, σ) summed over action dims; tanh's Jacobian does not depend on π.
-        let z = (u - mean) / log_std.clone().exp();
-        let log_prob = (z.powi_scalar(2).mul_scalar(-0.5) - log_std)
-            .sum_dim(1)
-            .reshape([b]);
-        let loss = (Tensor::from_inner(w.clone()) * log_prob).mean().neg();
+        let log_prob = self
+            .policy
+            .dataset_log_prob(batch.s.clone(), batch.a.clone());
+        let loss = awr_loss(Tensor::from_inner(weights.clone()), log_prob);
         let value = finite(self.step, "pi_loss", scalar(loss.clone()))?;
         let grads = GradientsParams::from_grads(loss.backward(), &self.policy);
-        self.policy = self
-            .pi_optim
-            .step(self.cfg.iql.lr, self.policy.clone(), grads);
+        let c = &self.cfg.iql;
+        let lr = if c.actor_cosine {
+            cosine_lr(c.lr, self.step, c.steps)
+        } else {
+            c.lr
+        };
+        self.policy = self.pi_optim.step(lr, self.policy.clone(), grads);
         Ok(BTreeMap::from([
             ("pi_loss".to_string(), value),
-            ("adv_mean".to_string(), scalar(adv.mean())),
-            ("weight_mean".to_string(), scalar(w.mean())),
+            ("weight_mean".to_string(), scalar(weights.mean())),
+            ("pi_lr".to_string(), lr),
         ]))
     }
 
-    /// Q by TD (Oracle, MR, PT) or by IPL's preference loss.
-    pub fn q_update(&mut self, batch: &Batch) -> Result<BTreeMap<String, f64>> {
+    /// Q by TD to r + `next_v` = γ(1 − d)V(s') (Oracle, MR, PT; read now when `None`) or by
+    /// IPL's preference loss.
+    pub fn q_update(
+        &mut self,
+        batch: &Batch,
+        next_v: Option<Tensor<1>>,
+    ) -> Result<BTreeMap<String, f64>> {
         let loss = match &self.objective {
             QObjective::Rewards(r) => {
+                let next_v = next_v.unwrap_or_else(|| self.next_value(batch));
                 let r: Vec<f32> = batch.idx.iter().map(|&i| r[i]).collect();
-                let y = self.td_target(batch, &r);
+                let inner = self.device.clone().inner();
+                let y = Tensor::<1>::from_floats(r.as_slice(), &inner) + next_v;
                 let q = self.q_values(batch.sa.clone());
                 let y: Tensor<2> = Tensor::from_inner(y.unsqueeze_dim(0));
-                // Both members fit the same target: Σ_k mean (Q_k − y)².
-                (q - y).powi_scalar(2).mean().mul_scalar(2.0)
+                // Both members fit the same target: the mean over k of mean (Q_k − y)².
+                (q - y).powi_scalar(2).mean()
             }
             QObjective::Preferences => self.ipl_loss(batch)?,
+            QObjective::Clone => {
+                return Err(LearnerError::Config("BC has no Q to update".into()));
+            }
         };
         let value = finite(self.step, "q_loss", scalar(loss.clone()))?;
         let grads = GradientsParams::from_grads(loss.backward(), &self.q);
@@ -367,12 +397,6 @@ impl Iql {
         let s2 = batch.s2.clone().inner().unsqueeze_dim(0);
         let v = self.v.valid().forward(s2).reshape([b]);
         v.mul_scalar(self.cfg.iql.gamma) * batch.not_done.clone()
-    }
-
-    /// y = r + γ(1 − d)V(s').
-    fn td_target(&self, batch: &Batch, r: &[f32]) -> Tensor<1> {
-        let inner = self.device.clone().inner();
-        Tensor::<1>::from_floats(r, &inner) + self.next_value(batch)
     }
 
     /// IPL: −E[y log σ(Σr_Q(σ¹) − Σr_Q(σ⁰)) + (1 − y) log σ(Σr_Q(σ⁰) − Σr_Q(σ¹))]
@@ -423,6 +447,7 @@ pub struct Batch {
     pub idx: Vec<usize>,
     pub len: usize,
     pub s: Tensor<2>,
+    pub a: Tensor<2>,
     pub sa: Tensor<2>,
     pub s2: Tensor<2>,
     pub not_done: Tensor<1>,
@@ -439,6 +464,7 @@ impl Batch {
             idx: idx.to_vec(),
             len: b,
             s: tensor2(data.gather_obs(idx), b, data.obs_dim, device),
+            a: tensor2(data.gather_act(idx), b, data.act_dim, device),
             sa: tensor2(data.gather_sa(idx), b, data.sa_dim(), device),
             s2: tensor2(data.gather_next_obs(idx), b, data.obs_dim, device),
             not_done: Tensor::<1>::from_floats(nd.as_slice(), &device.clone().inner()),
@@ -488,6 +514,81 @@ mod tests {
         for (a, b) in w.iter().zip(want) {
             assert!((a - b).abs() < 1e-4 * b.max(1.0), "{w:?}");
         }
+    }
+
+    #[test]
+    fn awr_loss_and_cosine_schedule_match_hand_computation() {
+        // −(1·(−1) + 2·(−3)) / 2 = 3.5
+        let l = scalar(awr_loss(t1(&[1.0, 2.0]), t1(&[-1.0, -3.0])));
+        assert!((l - 3.5).abs() < 1e-6, "{l}");
+        assert!((cosine_lr(3e-4, 0, 100) - 3e-4).abs() < 1e-12);
+        assert!((cosine_lr(3e-4, 50, 100) - 1.5e-4).abs() < 1e-12);
+        assert!(cosine_lr(3e-4, 100, 100).abs() < 1e-12);
+        assert!(
+            cosine_lr(3e-4, 150, 100).abs() < 1e-12,
+            "held at 0 past the end"
+        );
+    }
+
+    /// An IQL actor whose mean action is `tanh(bias)` everywhere and whose σ is `sigma`.
+    fn fixed_actor(bias: [f32; 2], sigma: [f32; 2]) -> Policy {
+        use burn::module::Param;
+        use burn::tensor::TensorData;
+        let device = inference_device();
+        let mut rng = stream(0, 0);
+        let mut p = Policy::new(
+            3,
+            2,
+            &[4],
+            Activation::Relu,
+            (-5.0, 2.0),
+            PolicyHead::TanhMeanGaussian,
+            &mut rng,
+            &device,
+        );
+        let last = p.net.layers.len() - 1;
+        let out = &mut p.net.layers[last];
+        out.weight = Param::from_tensor(Tensor::zeros([1, 4, 2], &device));
+        out.bias = Param::from_tensor(Tensor::from_data(
+            TensorData::new(bias.to_vec(), [1, 1, 2]),
+            &device,
+        ));
+        let ls: Vec<f32> = sigma.iter().map(|x| x.ln()).collect();
+        p.log_std = Some(Param::from_tensor(Tensor::from_data(
+            TensorData::new(ls, [1, 2]),
+            &device,
+        )));
+        p
+    }
+
+    #[test]
+    fn iql_actor_log_prob_is_that_of_the_dataset_action_under_a_tanh_mean_gaussian() {
+        let device = inference_device();
+        let p = fixed_actor([0.5f32.atanh(), 0.0], [0.5, 1.0]);
+        let s = tensor2(vec![0.3, -1.0, 2.0, 0.0, 0.0, 0.0], 2, 3, &device);
+        let a = tensor2(vec![1.0, -1.0, 0.25, 0.0], 2, 2, &device);
+        let lp = crate::nets::to_vec(p.dataset_log_prob(s.clone(), a));
+        // Row 0: a = (1, −1), mean (0.5, 0), σ (0.5, 1):
+        //   z = (1, −1): −½·1 − ln 0.5 − ½ln 2π  +  −½·1 − 0 − ½ln 2π = −2.144731.
+        // Row 1: a = (0.25, 0): z = (−0.5, 0): −0.125 + 0.693147 − 0.918939 − 0.918939.
+        let want = [-2.144_731_f32, -1.269_731];
+        for (g, w) in lp.iter().zip(want) {
+            assert!((g - w).abs() < 1e-5, "{lp:?} vs {want:?}");
+        }
+        // Mean action tanh(μ); sampled actions are clipped to [−1, 1].
+        let zeros = tensor2(vec![0.0; 4], 2, 2, &device);
+        let act = crate::nets::to_vec(p.act(s.clone(), zeros));
+        assert!(
+            (act[0] - 0.5).abs() < 1e-6 && act[1].abs() < 1e-6,
+            "{act:?}"
+        );
+        let big = tensor2(vec![10.0, -10.0, 0.2, 0.2], 2, 2, &device);
+        let act = crate::nets::to_vec(p.act(s, big));
+        assert_eq!((act[0], act[1]), (1.0, -1.0));
+        assert!(
+            (act[2] - 0.6).abs() < 1e-6 && (act[3] - 0.2).abs() < 1e-6,
+            "{act:?}"
+        );
     }
 
     #[test]

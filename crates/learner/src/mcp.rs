@@ -6,7 +6,7 @@ use crate::config::{LearnerConfig, Planner};
 use crate::data::TrainData;
 use crate::dynamics_mle::{DynamicsReport, dynamics_mle};
 use crate::error::{LearnerError, Result};
-use crate::nets::{DynamicsEnsemble, EnsMlp, Policy, RewardEnsemble};
+use crate::nets::{DynamicsEnsemble, EnsMlp, Policy, PolicyHead, RewardEnsemble};
 use crate::progress::Progress;
 use crate::reward_mle::{RewardReport, reward_mle, reward_table};
 use crate::rollout::{DeltaScale, Models};
@@ -151,12 +151,19 @@ impl Mcp {
             dynamics: hat.dynamics_hat.clone().fork(&device),
         }
         .train();
+        let mut models = models;
+        if !m.adversary_logvar_bounds {
+            let d = &mut models.dynamics;
+            d.max_logvar = d.max_logvar.clone().set_require_grad(false);
+            d.min_logvar = d.min_logvar.clone().set_require_grad(false);
+        }
         let policy = Policy::new(
             data.obs_dim,
             data.act_dim,
             &m.policy_hidden,
             m.policy_activation,
             (m.log_std_min, m.log_std_max),
+            PolicyHead::TanhGaussian,
             &mut init_rng,
             &device,
         );

@@ -9,7 +9,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData, activation};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-pub use mcp_proto::msg::Activation;
+pub use mcp_proto::msg::{Activation, PolicyHead};
 
 /// Applying an [`Activation`] to a tensor.
 pub trait Activate {
@@ -253,10 +253,19 @@ impl DynamicsEnsemble {
     }
 }
 
-/// Tanh-squashed Gaussian policy: an MLP giving the pre-tanh mean and log-std.
+/// The policy: an MLP over normalised states whose outputs a [`PolicyHead`] turns into an
+/// action distribution. Both heads act `tanh(μ(s))` when deterministic.
+/// - `TanhGaussian` (MCP): the MLP gives μ and a state-dependent log σ; `a = tanh(μ + σε)`.
+/// - `TanhMeanGaussian` (IQL's actor, BC): the MLP gives μ, `log_std` holds a
+///   state-independent log σ; `a = clip(tanh(μ) + σε, −1, 1)`, and the likelihood of a
+///   dataset action is that of N(tanh(μ), σ²) at the action itself.
 #[derive(Module, Debug)]
 pub struct Policy {
     pub net: EnsMlp,
+    /// `[1, A]` log σ of the `TanhMeanGaussian` head; `None` for `TanhGaussian`.
+    pub log_std: Option<Param<Tensor<2>>>,
+    #[module(skip)]
+    pub head: PolicyHead,
     #[module(skip)]
     pub log_std_min: f32,
     #[module(skip)]
@@ -264,43 +273,94 @@ pub struct Policy {
 }
 
 impl Policy {
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         obs_dim: usize,
         act_dim: usize,
         hidden: &[usize],
         activation: Activation,
         log_std: (f32, f32),
+        head: PolicyHead,
         rng: &mut ChaCha8Rng,
         device: &Device,
     ) -> Self {
+        let (out, log_std_param) = match head {
+            PolicyHead::TanhGaussian => (2 * act_dim, None),
+            // log σ starts at 0 (σ = 1), as in CORL's GaussianPolicy.
+            PolicyHead::TanhMeanGaussian => (act_dim, Some(Tensor::zeros([1, act_dim], device))),
+        };
+        let net = EnsMlp::new(1, obs_dim, hidden, out, activation, rng, device);
         Self {
-            net: EnsMlp::new(1, obs_dim, hidden, 2 * act_dim, activation, rng, device),
+            net,
+            log_std: log_std_param.map(|t| param(t, rng)),
+            head,
             log_std_min: log_std.0,
             log_std_max: log_std.1,
         }
     }
 
     pub fn act_dim(&self) -> usize {
-        self.net.layers[self.net.layers.len() - 1].bias.val().dims()[2] / 2
+        let out = self.net.layers[self.net.layers.len() - 1].bias.val().dims()[2];
+        match self.head {
+            PolicyHead::TanhGaussian => out / 2,
+            PolicyHead::TanhMeanGaussian => out,
+        }
     }
 
-    /// Normalised states `[B, D]` → pre-tanh (mean, log_std), each `[B, A]`.
+    /// Normalised states `[B, D]` → (μ, log σ), each `[B, A]`; μ is pre-tanh for both heads.
     pub fn forward(&self, s: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         let a = self.act_dim();
         let out = self.net.forward(s.unsqueeze_dim(0)).squeeze_dim::<2>(0);
         let b = out.dims()[0];
-        let mean = out.clone().slice([0..b, 0..a]);
-        let raw = out.slice([0..b, a..2 * a]);
-        // Smooth squash of the raw output into [log_std_min, log_std_max].
-        let span = f64::from(self.log_std_max - self.log_std_min);
-        let log_std = (activation::tanh(raw).add_scalar(1.0))
-            .mul_scalar(0.5 * span)
-            .add_scalar(f64::from(self.log_std_min));
-        (mean, log_std)
+        match &self.log_std {
+            None => {
+                let mean = out.clone().slice([0..b, 0..a]);
+                let raw = out.slice([0..b, a..2 * a]);
+                // Smooth squash of the raw output into [log_std_min, log_std_max].
+                let span = f64::from(self.log_std_max - self.log_std_min);
+                let log_std = (activation::tanh(raw).add_scalar(1.0))
+                    .mul_scalar(0.5 * span)
+                    .add_scalar(f64::from(self.log_std_min));
+                (mean, log_std)
+            }
+            Some(log_std) => {
+                let log_std = log_std
+                    .val()
+                    .clamp(self.log_std_min, self.log_std_max)
+                    .expand([b, a]);
+                (out, log_std)
+            }
+        }
     }
 
-    /// Reparameterised sample `a = tanh(μ + σ·ε)`; also returns (μ, log σ, u).
+    /// Actions for states `s` with standard-normal noise `eps` (zeros: the mean action).
+    pub fn act(&self, s: Tensor<2>, eps: Tensor<2>) -> Tensor<2> {
+        let (mean, log_std) = self.forward(s);
+        match self.head {
+            PolicyHead::TanhGaussian => activation::tanh(mean + log_std.exp() * eps),
+            PolicyHead::TanhMeanGaussian => {
+                (activation::tanh(mean) + log_std.exp() * eps).clamp(-1.0, 1.0)
+            }
+        }
+    }
+
+    /// log π(a|s) of dataset actions `a [B, A]` under the `TanhMeanGaussian` head:
+    /// Σ_dims log N(a; tanh(μ(s)), σ²) → `[B]` (IQL's policy extraction, BC).
+    pub fn dataset_log_prob(&self, s: Tensor<2>, a: Tensor<2>) -> Tensor<1> {
+        debug_assert_eq!(self.head, PolicyHead::TanhMeanGaussian);
+        let (mean, log_std) = self.forward(s);
+        let b = a.dims()[0];
+        let z = (a - activation::tanh(mean)) / log_std.clone().exp();
+        (z.powi_scalar(2).mul_scalar(-0.5) - log_std)
+            .sub_scalar(0.5 * (2.0 * std::f64::consts::PI).ln())
+            .sum_dim(1)
+            .reshape([b])
+    }
+
+    /// Reparameterised sample of the `TanhGaussian` head, `a = tanh(μ + σ·ε)`, with the
+    /// quantities MCP's losses need (μ, log σ, u).
     pub fn sample(&self, s: Tensor<2>, eps: Tensor<2>) -> PolicySample {
+        debug_assert_eq!(self.head, PolicyHead::TanhGaussian);
         let (mean, log_std) = self.forward(s);
         let u = mean.clone() + log_std.clone().exp() * eps;
         PolicySample {

@@ -1,18 +1,17 @@
 //! Policy snapshots: the policy and its normalisation as a wire message, and an [`Actor`]
 //! rebuilt from a snapshot alone (what evaluators run).
 
-use crate::data::normals;
 use crate::error::{LearnerError, Result};
 use crate::mcp::{load_module, module_bytes};
 use crate::nets::{Policy, tensor2, to_vec};
 use burn::module::Module;
-use burn::tensor::{Device, activation};
+use burn::tensor::Device;
 use mcp_proto::keys::Id;
 use mcp_proto::msg::{NormStats, PolicyArch, PolicySnapshot};
-use rand_chacha::ChaCha8Rng;
 
-/// `weights` of a snapshot: the policy module as a burnpack record.
-pub const WEIGHTS_FORMAT: &str = "burnpack-tanh-gaussian-v1";
+/// `weights` of a snapshot: the policy module (either head, `arch.head` says which) as a
+/// burnpack record.
+pub const WEIGHTS_FORMAT: &str = "burnpack-policy-v2";
 
 /// Describe `policy` (trained on z-normalised states) as a snapshot.
 #[allow(clippy::too_many_arguments)]
@@ -44,6 +43,7 @@ pub fn make_snapshot(
             activation: net.activation,
             log_std_min: policy.log_std_min,
             log_std_max: policy.log_std_max,
+            head: policy.head,
         },
         norm: norm.clone(),
         weights_format: WEIGHTS_FORMAT.to_string(),
@@ -90,6 +90,7 @@ impl Actor {
             &hidden,
             arch.activation,
             (arch.log_std_min, arch.log_std_max),
+            arch.head,
             &mut rng,
             device,
         );
@@ -111,10 +112,11 @@ impl Actor {
         self.act_dim
     }
 
-    /// Actions for `rows` raw observations (row-major): `tanh(μ)` when deterministic, else a
-    /// sample `tanh(μ + σε)` with ε from `rng`.
-    pub fn act(&self, obs: &[f32], deterministic: bool, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    /// Actions for `rows` raw observations (row-major) with standard-normal noise `eps`
+    /// (`rows × act_dim`; a row of zeros gives that row's mean action `tanh(μ)`).
+    pub fn act(&self, obs: &[f32], eps: &[f32]) -> Vec<f32> {
         let rows = obs.len() / self.obs_dim;
+        debug_assert_eq!(eps.len(), rows * self.act_dim);
         let normed: Vec<f32> = obs
             .chunks(self.obs_dim)
             .flat_map(|r| {
@@ -125,17 +127,7 @@ impl Actor {
             })
             .collect();
         let s = tensor2(normed, rows, self.obs_dim, &self.device);
-        if deterministic {
-            let (mean, _) = self.policy.forward(s);
-            to_vec(activation::tanh(mean))
-        } else {
-            let eps = tensor2(
-                normals(rows * self.act_dim, rng),
-                rows,
-                self.act_dim,
-                &self.device,
-            );
-            to_vec(self.policy.sample(s, eps).action)
-        }
+        let eps = tensor2(eps.to_vec(), rows, self.act_dim, &self.device);
+        to_vec(self.policy.act(s, eps))
     }
 }

@@ -107,7 +107,7 @@ fn policy_reward(t: &Iql) -> f32 {
     for _ in 0..starts {
         let mut s: Vec<f32> = (0..D).map(|_| rng.random_range(-1.0..1.0)).collect();
         for _ in 0..steps {
-            let a = actor.act(&s, true, &mut rng);
+            let a = actor.act(&s, &[0.0; A]);
             total += reward(&s, &a);
             s = step(&s, &a);
         }

@@ -241,17 +241,12 @@ fn snapshot_decoded_elsewhere_acts_identically_and_runs_are_deterministic() {
     let raw: Vec<f32> = (0..5 * D)
         .map(|i| ((i * 37) % 11) as f32 / 5.0 - 1.0)
         .collect();
-    let mut r1 = ChaCha8Rng::seed_from_u64(1);
-    let mut r2 = ChaCha8Rng::seed_from_u64(1);
-    assert_eq!(
-        here.act(&raw, true, &mut r1),
-        there.act(&raw, true, &mut r2)
-    );
-    assert_eq!(
-        here.act(&raw, false, &mut r1),
-        there.act(&raw, false, &mut r2)
-    );
-    let acts = there.act(&raw, true, &mut r1);
+    let zeros = vec![0.0; 5 * A];
+    let noise: Vec<f32> = (0..5 * A).map(|i| (i as f32 * 0.37).sin()).collect();
+    assert_eq!(here.act(&raw, &zeros), there.act(&raw, &zeros));
+    assert_eq!(here.act(&raw, &noise), there.act(&raw, &noise));
+    assert_ne!(here.act(&raw, &zeros), here.act(&raw, &noise));
+    let acts = there.act(&raw, &zeros);
     assert_eq!(acts.len(), 5 * A);
     assert!(acts.iter().all(|x| x.abs() < 1.0));
     // A snapshot with a foreign format is refused with a clear error.
