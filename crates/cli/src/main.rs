@@ -11,6 +11,7 @@ mod results;
 mod summarize;
 mod sweep;
 mod train;
+mod yardstick;
 
 use anyhow::Result;
 
@@ -46,7 +47,7 @@ enum Command {
     BenchBridge(bench::BenchBridgeArgs),
     /// Train one MCP run (a learner node); publishes snapshots and metrics with --router.
     Train(train::TrainArgs),
-    /// Behaviour cloning with MCP's policy network (does BC already solve this dataset?).
+    /// Behaviour cloning with IQL's actor (does BC already solve this dataset?).
     Bc(train::BcArgs),
     /// Evaluate policy snapshots in simulation (SPEC §5).
     Eval(evaluate::EvalArgs),
@@ -70,6 +71,8 @@ enum Command {
     Worker(sweep::WorkerArgs),
     /// Score runs from their evaluations (mean of the last 5) and write the result file.
     Summarize(summarize::SummarizeArgs),
+    /// Does a dataset separate methods? BC, Oracle-IQL and MR at one budget, both ways.
+    Yardstick(yardstick::YardstickArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -126,5 +129,6 @@ fn main() -> Result<()> {
         Command::Router(a) => router(a),
         Command::BenchLearner(a) => learner_bench::bench_learner(a),
         Command::Summarize(a) => summarize::summarize(a),
+        Command::Yardstick(a) => yardstick::yardstick(a),
     }
 }
