@@ -439,7 +439,11 @@ impl Default for McpConfig {
     }
 }
 
-/// Paper Table 7: (λ1, λ2, λb) per Meta-World task.
+/// Paper Table 7: (λ1, λ2, λb) per Meta-World task — except lever-pull's λb, 1 here instead
+/// of the table's 0.01: with the `reparam` policy update (ascent normalised to −1) λb = 0.01
+/// leaves the policy unconstrained and MCP scored 0 % at every snapshot in every probe with
+/// it, while λb = 1 learns (docs/RESULTS.md, "MCP on lever-pull"). `--set mcp.lambda_b=0.01`
+/// gives the table's value.
 pub const TASK_LAMBDAS: [(&str, f64, f64, f64); 8] = [
     ("button-press-topdown", 10.0, 1e-5, 3.0),
     ("box-close", 0.1, 3e-3, 3.0),
@@ -448,7 +452,7 @@ pub const TASK_LAMBDAS: [(&str, f64, f64, f64); 8] = [
     ("dial-turn", 10.0, 1e-2, 3.0),
     ("sweep-into", 0.3, 0.1, 3.0),
     ("drawer-open", 1.0, 3e-2, 1.0),
-    ("lever-pull", 1.0, 1e-2, 1e-2),
+    ("lever-pull", 1.0, 1e-2, 1.0),
 ];
 
 impl LearnerConfig {
