@@ -7,7 +7,8 @@
 # 1 thread each, which gets more steps/s out of 2 cores than 1 trial with 2 threads), then
 # `mcp sweep report` and the per-row curve figures in docs/figures/. Safe to run again: a
 # finished sweep only re-reports, an interrupted one
-# resumes. 25 evaluation episodes per snapshot (authors' protocol); extra arguments go to
+# resumes. 25 evaluation episodes per snapshot, each played with the mean action and sampled
+# (stopped at the first success); extra arguments go to
 # launch.sh (e.g. --eval-episodes 50 overrides that). A part of the table, with the trial ids
 # and seeds it has in the whole:
 #   deploy/sweep-table.sh table2 --only task=lever-pull

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
+import sys
 import time
 
 import numpy as np
@@ -149,7 +149,9 @@ def main():
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"curve": curve, "steps": args.steps, "seed": args.seed, "wall_s": wall,
-                       "data": args.data, "episodes": args.episodes}, f, indent=1)
+                       "data": args.data, "episodes": args.episodes,
+                       "command": "python tools/iql_reference.py " + " ".join(sys.argv[1:]),
+                       "date": time.strftime("%Y-%m-%d", time.gmtime())}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -354,6 +354,8 @@ pub fn yardstick(a: YardstickArgs) -> Result<()> {
     entry.insert("separates".into(), json!(separates));
     entry.insert("data_success_in_band".into(), json!(in_band));
     entry.insert("mode_weights".into(), json!(a.mode_weights));
+    entry.insert("set".into(), json!(a.set));
+    entry.insert("steps".into(), json!(a.steps));
     entry.insert("wall_s".into(), json!(t0.elapsed().as_secs_f64()));
     entry.insert("date".into(), json!(crate::results::today()));
     println!(
