@@ -17,7 +17,7 @@ import sys
 
 import zenoh
 
-SCHEMA = 1
+SCHEMA = 2
 
 
 def main() -> int:
@@ -70,6 +70,7 @@ def main() -> int:
             elif msg.get("kind") == "eval_result":
                 print(
                     f"{msg['run_id']} eval step {msg['step']}: success {100 * msg['success_rate']:.1f} % "
+                    f"deterministic, {100 * msg['stochastic_success_rate']:.1f} % stochastic "
                     f"over {msg['episodes']} episodes (by {msg['evaluator_id']})",
                     flush=True,
                 )

@@ -479,7 +479,9 @@ fn python_example_prints_live_metrics() {
         "{stdout}"
     );
     assert!(
-        stdout.contains("py-test eval step 20: success 50.0 % over 4 episodes (by ev-x)"),
+        stdout.contains(
+            "py-test eval step 20: success 50.0 % deterministic, 0.0 % stochastic over 4 episodes (by ev-x)"
+        ),
         "{stdout}"
     );
     assert!(stderr.contains("skipping a non-JSON message"), "{stderr}");
