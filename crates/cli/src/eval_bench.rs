@@ -228,11 +228,14 @@ pub fn bench_eval(a: BenchEvalArgs) -> Result<()> {
         }
         let eps = f64::from(episodes) / wall;
         println!(
-            "{n} evaluator(s): {episodes} episodes of {} snapshots in {wall:.1} s = {eps:.2} episodes/s (snapshots per evaluator: {:?})",
+            "{n} evaluator(s): {episodes} episodes of {} snapshots, each played with the mean and with sampled actions, in {wall:.1} s = {eps:.2} episodes/s, {:.2} plays/s (snapshots per evaluator: {:?})",
             a.snapshots,
+            2.0 * eps,
             per_node.values().collect::<Vec<_>>()
         );
+        // An episode is one reset seed played both ways (SPEC §5): two 500-step plays here.
         fields.insert(format!("episodes_per_s_{n}"), json!(eps));
+        fields.insert(format!("plays_per_s_{n}"), json!(2.0 * eps));
         fields.insert(format!("wall_s_{n}"), json!(wall));
         // Latency with idle evaluators: one snapshot at a time, each waited for.
         let mut lat = Vec::new();

@@ -126,22 +126,29 @@ fn learned(algorithm: Algorithm, steps: u64) -> (f32, f32) {
 }
 
 /// The reward of IQL's ideal extracted policy on this data: rewards do not depend on the
-/// state, so Q − V = r̃(a) − const and the advantage-weighted fit of π's pre-tanh Gaussian
-/// has its mean at the exp(β·r̃)-weighted mean of atanh(a) over the data (r̃ min-max
-/// normalised). β = 3 on [0, 1] rewards tilts only mildly: part of the optimal 1.4.
+/// state, so Q − V = r̃(a) − const, and the advantage-weighted maximum-likelihood fit of the
+/// actor N(tanh μ, σ²) has its mean action tanh μ at the exp(β·r̃)-weighted mean of the
+/// dataset actions (r̃ min-max normalised). β = 3 on [0, 1] rewards tilts only mildly: about
+/// 0.34 of the optimal 1.4.
 fn ideal_awr_reward(data: &TrainData, beta: f32) -> f32 {
     let r = mcp_learner::iql::min_max(&data.reward).unwrap();
     let w: Vec<f32> = r.iter().map(|x| (beta * x).exp()).collect();
     let total: f32 = w.iter().sum();
     let a: Vec<f32> = (0..A)
-        .map(|j| {
-            let u: f32 = (0..data.n)
-                .map(|i| w[i] * data.act[i * A + j].clamp(-0.9999, 0.9999).atanh())
-                .sum();
-            (u / total).tanh()
-        })
+        .map(|j| (0..data.n).map(|i| w[i] * data.act[i * A + j]).sum::<f32>() / total)
         .collect();
     reward(&[0.0; D], &a)
+}
+
+/// A preference-based baseline learns when its policy gains at least half of what the ideal
+/// advantage-weighted policy gains over the behaviour.
+fn half_the_ideal_gain(algorithm: Algorithm) {
+    let ideal = ideal_awr_reward(&synthetic(60, 300, 1), 3.0);
+    let (got, behaviour) = learned(algorithm, 3000);
+    assert!(
+        got > behaviour + 0.5 * (ideal - behaviour),
+        "{algorithm:?} earns {got:.3}; behaviour {behaviour:.3}, ideal policy {ideal:.3}"
+    );
 }
 
 #[test]
@@ -150,26 +157,30 @@ fn oracle_iql_reaches_its_ideal_advantage_weighted_policy() {
     let ideal = ideal_awr_reward(&data, 3.0);
     let (got, behaviour) = learned(Algorithm::Oracle, 3000);
     assert!(
-        got > 0.8 * ideal && got > behaviour + 0.25,
+        got > 0.8 * ideal && got > behaviour + 0.5 * (ideal - behaviour),
         "Oracle-IQL earns {got:.3} per step; its ideal policy {ideal:.3}, behaviour {behaviour:.3}"
     );
 }
 
 #[test]
 fn mr_learns_from_the_reward_ensemble() {
-    let (got, behaviour) = learned(Algorithm::Mr, 3000);
-    assert!(
-        got > behaviour + 0.25,
-        "MR earns {got:.3}, behaviour {behaviour:.3}"
-    );
+    half_the_ideal_gain(Algorithm::Mr);
 }
 
 #[test]
 fn ipl_learns_from_preferences_alone() {
-    let (got, behaviour) = learned(Algorithm::Ipl, 3000);
+    half_the_ideal_gain(Algorithm::Ipl);
+}
+
+#[test]
+fn bc_clones_the_behaviour_and_gains_nothing() {
+    // Every weight 1: the mean action is the data's mean action, ≈ 0 here, earning about
+    // what the behaviour earns — far below the advantage-weighted policies.
+    let (got, behaviour) = learned(Algorithm::Bc, 3000);
+    let ideal = ideal_awr_reward(&synthetic(60, 300, 1), 3.0);
     assert!(
-        got > behaviour + 0.25,
-        "IPL earns {got:.3}, behaviour {behaviour:.3}"
+        (got - behaviour).abs() < 0.25 * (ideal - behaviour),
+        "BC earns {got:.3}; behaviour {behaviour:.3}, ideal {ideal:.3}"
     );
 }
 
@@ -183,11 +194,7 @@ fn pt_predicts_held_out_preferences_and_its_policy_learns() {
         .and_then(|r| r["holdout_accuracy"].as_f64())
         .unwrap();
     assert!(acc > 0.7, "PT holdout accuracy {acc}");
-    let (got, behaviour) = learned(Algorithm::Pt, 3000);
-    assert!(
-        got > behaviour + 0.25,
-        "PT earns {got:.3}, behaviour {behaviour:.3}"
-    );
+    half_the_ideal_gain(Algorithm::Pt);
 }
 
 fn mean(v: &[f32]) -> f32 {

@@ -95,9 +95,10 @@ fn json_round_trip_and_fields() {
     let r = eval_result();
     let bytes = encode_json(&r).unwrap();
     let v: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
-    assert_eq!(v["schema"], 1);
+    assert_eq!(v["schema"], SCHEMA_VERSION);
     assert_eq!(v["kind"], "eval_result");
     assert_eq!(v["success_rate"], 0.5);
+    assert!(v["stochastic_success_rate"].is_number());
     assert_eq!(decode_json::<EvalResult>(&bytes).unwrap(), r);
 }
 
@@ -109,7 +110,7 @@ fn wrong_version_kind_and_values_are_rejected() {
         decode::<PolicySnapshot>(&bytes),
         Err(ProtoError::WrongSchema {
             found: 9,
-            expected: 1
+            expected: SCHEMA_VERSION
         })
     ));
 
@@ -146,12 +147,13 @@ fn wrong_version_kind_and_values_are_rejected() {
 
     let mut v: serde_json::Value =
         serde_json::from_slice(&encode_json(&eval_result()).unwrap()).unwrap();
-    v["schema"] = 2.into();
+    // A result of the schema-1 layout (one evaluation mode) is refused, not misread.
+    v["schema"] = 1.into();
     assert!(matches!(
         decode_json::<EvalResult>(&serde_json::to_vec(&v).unwrap()),
-        Err(ProtoError::WrongSchema { found: 2, .. })
+        Err(ProtoError::WrongSchema { found: 1, .. })
     ));
-    v["schema"] = 1.into();
+    v["schema"] = SCHEMA_VERSION.into();
     v["kind"] = "heartbeat".into();
     assert!(matches!(
         decode_json::<EvalResult>(&serde_json::to_vec(&v).unwrap()),
@@ -242,7 +244,7 @@ fn metrics_schedule_lists_every_scheduled_step() {
     m.snapshot_every = 0;
     assert_eq!(m.schedule(), None);
     // A metrics message from a tool that does not know the field still decodes.
-    let json = br#"{"schema":1,"kind":"training_metrics","run_id":"r","step":1,"total_steps":2,"phase":"mcp","steps_per_s":1.0,"wall_s":1.0,"values":{}}"#;
+    let json = br#"{"schema":2,"kind":"training_metrics","run_id":"r","step":1,"total_steps":2,"phase":"mcp","steps_per_s":1.0,"wall_s":1.0,"values":{}}"#;
     assert_eq!(
         decode_json::<TrainingMetrics>(json).unwrap().snapshot_every,
         0
