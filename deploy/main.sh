@@ -33,7 +33,9 @@ if [ "$PAPER" = 1 ]; then
     STEPS=${STEPS:-100000}; EVERY=${EVERY:-5000}; EPISODES_EVAL=${EPISODES_EVAL:-100}
     PRETRAIN=()
 else
-    STEPS=${STEPS:-15000}; EVERY=${EVERY:-1500}; EPISODES_EVAL=${EPISODES_EVAL:-50}
+    # 25 reset seeds per evaluation, each played with the mean action and sampled: the 50
+    # plays that 50 one-mode episodes were, so the job keeps its ~10 minutes on 2 cores.
+    STEPS=${STEPS:-15000}; EVERY=${EVERY:-1500}; EPISODES_EVAL=${EPISODES_EVAL:-25}
     PRETRAIN=(--set reward.epochs=100 --set dynamics.max_epochs=10)
 fi
 ENDPOINT=tcp/127.0.0.1:$PORT
