@@ -26,7 +26,8 @@ pub struct SummarizeArgs {
     pub out: Option<PathBuf>,
 }
 
-fn mean_std(v: &[f64]) -> (f64, f64) {
+/// Mean and population standard deviation.
+pub fn mean_std(v: &[f64]) -> (f64, f64) {
     let n = v.len().max(1) as f64;
     let m = v.iter().sum::<f64>() / n;
     (

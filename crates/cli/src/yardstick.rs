@@ -18,6 +18,8 @@ use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
+use crate::summarize::mean_std;
+
 /// The bar a dataset must clear: Oracle − BC in deterministic success.
 pub const SEPARATION_BAR: f64 = 0.15;
 
@@ -69,15 +71,6 @@ pub struct YardstickArgs {
     /// instead of merging it under `tasks`.
     #[arg(long)]
     pub flat: bool,
-}
-
-fn mean_std(v: &[f64]) -> (f64, f64) {
-    let n = v.len().max(1) as f64;
-    let m = v.iter().sum::<f64>() / n;
-    (
-        m,
-        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt(),
-    )
 }
 
 /// Snapshots every tenth of the budget; the score is the mean of the last three.

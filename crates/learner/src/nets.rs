@@ -262,10 +262,9 @@ impl DynamicsEnsemble {
 #[derive(Module, Debug)]
 pub struct Policy {
     pub net: EnsMlp,
-    /// `[1, A]` log σ of the `TanhMeanGaussian` head; `None` for `TanhGaussian`.
+    /// `[1, A]` log σ of the `TanhMeanGaussian` head; `None` for `TanhGaussian` (so this
+    /// field is what says which head a policy has, see [`Policy::head`]).
     pub log_std: Option<Param<Tensor<2>>>,
-    #[module(skip)]
-    pub head: PolicyHead,
     #[module(skip)]
     pub log_std_min: f32,
     #[module(skip)]
@@ -293,15 +292,22 @@ impl Policy {
         Self {
             net,
             log_std: log_std_param.map(|t| param(t, rng)),
-            head,
             log_std_min: log_std.0,
             log_std_max: log_std.1,
         }
     }
 
+    /// Which head this policy has: a state-independent log σ parameter makes it IQL's.
+    pub fn head(&self) -> PolicyHead {
+        match self.log_std {
+            None => PolicyHead::TanhGaussian,
+            Some(_) => PolicyHead::TanhMeanGaussian,
+        }
+    }
+
     pub fn act_dim(&self) -> usize {
         let out = self.net.layers[self.net.layers.len() - 1].bias.val().dims()[2];
-        match self.head {
+        match self.head() {
             PolicyHead::TanhGaussian => out / 2,
             PolicyHead::TanhMeanGaussian => out,
         }
@@ -336,7 +342,7 @@ impl Policy {
     /// Actions for states `s` with standard-normal noise `eps` (zeros: the mean action).
     pub fn act(&self, s: Tensor<2>, eps: Tensor<2>) -> Tensor<2> {
         let (mean, log_std) = self.forward(s);
-        match self.head {
+        match self.head() {
             PolicyHead::TanhGaussian => activation::tanh(mean + log_std.exp() * eps),
             PolicyHead::TanhMeanGaussian => {
                 (activation::tanh(mean) + log_std.exp() * eps).clamp(-1.0, 1.0)
@@ -347,7 +353,7 @@ impl Policy {
     /// log π(a|s) of dataset actions `a [B, A]` under the `TanhMeanGaussian` head:
     /// Σ_dims log N(a; tanh(μ(s)), σ²) → `[B]` (IQL's policy extraction, BC).
     pub fn dataset_log_prob(&self, s: Tensor<2>, a: Tensor<2>) -> Tensor<1> {
-        debug_assert_eq!(self.head, PolicyHead::TanhMeanGaussian);
+        debug_assert_eq!(self.head(), PolicyHead::TanhMeanGaussian);
         let (mean, log_std) = self.forward(s);
         let b = a.dims()[0];
         let z = (a - activation::tanh(mean)) / log_std.clone().exp();
@@ -360,7 +366,7 @@ impl Policy {
     /// Reparameterised sample of the `TanhGaussian` head, `a = tanh(μ + σ·ε)`, with the
     /// quantities MCP's losses need (μ, log σ, u).
     pub fn sample(&self, s: Tensor<2>, eps: Tensor<2>) -> PolicySample {
-        debug_assert_eq!(self.head, PolicyHead::TanhGaussian);
+        debug_assert_eq!(self.head(), PolicyHead::TanhGaussian);
         let (mean, log_std) = self.forward(s);
         let u = mean.clone() + log_std.clone().exp() * eps;
         PolicySample {

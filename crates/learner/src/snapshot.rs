@@ -43,7 +43,7 @@ pub fn make_snapshot(
             activation: net.activation,
             log_std_min: policy.log_std_min,
             log_std_max: policy.log_std_max,
-            head: policy.head,
+            head: policy.head(),
         },
         norm: norm.clone(),
         weights_format: WEIGHTS_FORMAT.to_string(),
