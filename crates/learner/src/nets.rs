@@ -65,10 +65,18 @@ impl EnsLinear {
     /// The members listed in `keep`, as a smaller ensemble.
     pub fn select_members(&self, keep: &Tensor<1, Int>) -> Self {
         Self {
-            weight: Param::from_tensor(self.weight.val().select(0, keep.clone()).detach()),
-            bias: Param::from_tensor(self.bias.val().select(0, keep.clone()).detach()),
+            weight: select_rows(&self.weight, keep),
+            bias: select_rows(&self.bias, keep),
         }
     }
+}
+
+/// Members `keep` of an ensemble parameter, under the parameter's own id: a fresh id would
+/// be drawn at random and the same seed would no longer give byte-identical records.
+fn select_rows<const D: usize>(p: &Param<Tensor<D>>, keep: &Tensor<1, Int>) -> Param<Tensor<D>> {
+    let mut q = Param::from_tensor(p.val().select(0, keep.clone()).detach());
+    q.id = p.id;
+    q
 }
 
 /// A trainable parameter whose id also comes from the run's stream, so that the same seed
@@ -247,8 +255,8 @@ impl DynamicsEnsemble {
         let idx = int_tensor(keep, &device);
         Self {
             net: self.net.select_members(keep),
-            max_logvar: Param::from_tensor(self.max_logvar.val().select(0, idx.clone()).detach()),
-            min_logvar: Param::from_tensor(self.min_logvar.val().select(0, idx).detach()),
+            max_logvar: select_rows(&self.max_logvar, &idx),
+            min_logvar: select_rows(&self.min_logvar, &idx),
         }
     }
 }
