@@ -4,7 +4,7 @@
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use mcp_dataset::{Dataset, Preferences};
 use mcp_learner::checkpoint::{load_pretrained, pretrained_name, save_pretrained};
 use mcp_learner::config::algorithm_overrides;
@@ -15,6 +15,7 @@ use mcp_learner::snapshot::make_snapshot;
 use mcp_learner::{Algorithm, Iql, LearnerConfig, Mcp, Trainer, pretrain};
 use mcp_proto::keys::Id;
 use mcp_proto::msg::{PolicySnapshot, TrainingMetrics};
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -95,26 +96,39 @@ fn progress_bar(phase: &str, total: u64) -> ProgressBar {
     b
 }
 
-/// Pre-training progress: a bar, and (with a bus) metrics in the phase's units (epochs), at
-/// most once a second, so watchers see the run before its first MCP step.
+/// Pre-training progress: a bar per phase (r̂ and P̂ are fitted side by side), and (with a
+/// bus) metrics in the phase's units (epochs), at most once a second per phase, so watchers
+/// see the run before its first MCP step.
 struct Bar<'a> {
-    bar: Option<ProgressBar>,
+    bars: MultiProgress,
+    phases: BTreeMap<String, (ProgressBar, Option<Instant>)>,
     bus: Option<(&'a mcp_bus::Bus, &'a Id, Instant)>,
-    last_publish: Option<Instant>,
+}
+
+impl<'a> Bar<'a> {
+    fn new(bus: Option<(&'a mcp_bus::Bus, &'a Id, Instant)>) -> Self {
+        Self {
+            bars: MultiProgress::new(),
+            phases: BTreeMap::new(),
+            bus,
+        }
+    }
 }
 
 impl Progress for Bar<'_> {
     fn update(&mut self, phase: &str, done: u64, total: u64, msg: &str) {
-        let bar = self.bar.get_or_insert_with(|| progress_bar(phase, total));
+        let bars = &self.bars;
+        let (bar, last_publish) = self
+            .phases
+            .entry(phase.to_owned())
+            .or_insert_with(|| (bars.add(progress_bar(phase, total)), None));
         bar.set_length(total);
         bar.set_position(done);
         bar.set_message(msg.to_string());
         if let Some((bus, run, t0)) = self.bus
-            && self
-                .last_publish
-                .is_none_or(|t| t.elapsed().as_secs_f64() >= 1.0)
+            && last_publish.is_none_or(|t| t.elapsed().as_secs_f64() >= 1.0)
         {
-            self.last_publish = Some(Instant::now());
+            *last_publish = Some(Instant::now());
             let per_s = bar.per_sec();
             let m = TrainingMetrics {
                 run_id: run.clone(),
@@ -132,8 +146,8 @@ impl Progress for Bar<'_> {
         }
     }
 
-    fn finish(&mut self, _phase: &str) {
-        if let Some(b) = self.bar.take() {
+    fn finish(&mut self, phase: &str) {
+        if let Some((b, _)) = self.phases.remove(phase) {
             b.finish();
         }
     }
@@ -265,11 +279,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         None => None,
     };
     let stop = mcp_bus::shutdown_flag()?;
-    let mut bar = Bar {
-        bar: None,
-        bus: bus.as_ref().map(|b| (b, &run_id, t0)),
-        last_publish: None,
-    };
+    let mut bar = Bar::new(bus.as_ref().map(|b| (b, &run_id, t0)));
 
     let mut trainer: Box<dyn Trainer> = match cfg.algorithm {
         Algorithm::Mcp => Box::new(mcp_trainer(&a, &cfg, data, &device, &mut bar, &task)?),
@@ -472,11 +482,7 @@ pub fn bc(a: BcArgs) -> Result<()> {
         .unwrap_or_else(|| "bc".into());
     let run_id = Id::new(&run_name).with_context(|| format!("run id `{run_name}`"))?;
     let device = training_device();
-    let mut bar = Bar {
-        bar: None,
-        bus: None,
-        last_publish: None,
-    };
+    let mut bar = Bar::new(None);
     let t0 = Instant::now();
     let mut write = |step: u64, p: &mcp_learner::nets::Policy| -> mcp_learner::Result<()> {
         let snap = make_snapshot(p, &data.norm, run_id.clone(), step, true, "bc", &task)?;

@@ -7,7 +7,7 @@ use crate::data::TrainData;
 use crate::dynamics_mle::{DynamicsReport, dynamics_mle};
 use crate::error::{LearnerError, Result};
 use crate::nets::{DynamicsEnsemble, EnsMlp, Policy, PolicyHead, RewardEnsemble};
-use crate::progress::Progress;
+use crate::progress::{Progress, Shared};
 use crate::reward_mle::{RewardReport, reward_mle, reward_table};
 use crate::rollout::{DeltaScale, Models};
 use burn::module::Module;
@@ -38,26 +38,43 @@ pub struct Pretrained {
 }
 
 /// Steps 1–2: r̂ and P̂ (elites only). `device` is the autodiff training device.
+///
+/// The two fits share nothing but the data, and each draws from its own stream (1: r̂,
+/// 2: P̂), so they run side by side on two threads: the result is the same as one after the
+/// other, in the time of the longer one.
 pub fn pretrain(
     cfg: &LearnerConfig,
     data: &TrainData,
     device: &Device,
-    progress: &mut dyn Progress,
+    progress: &mut (dyn Progress + Send),
 ) -> Result<Pretrained> {
-    let (reward, reward_report) = reward_mle(
-        &cfg.reward,
-        data,
-        &mut stream(cfg.seed, 1),
-        device,
-        progress,
-    )?;
-    let (dynamics, dynamics_report) = dynamics_mle(
-        &cfg.dynamics,
-        data,
-        &mut stream(cfg.seed, 2),
-        device,
-        progress,
-    )?;
+    let shared = Shared::new(progress);
+    let (reward, dynamics) = std::thread::scope(|s| {
+        let dynamics = s.spawn(|| {
+            let mut progress = &shared;
+            dynamics_mle(
+                &cfg.dynamics,
+                data,
+                &mut stream(cfg.seed, 2),
+                device,
+                &mut progress,
+            )
+        });
+        let mut progress = &shared;
+        let reward = reward_mle(
+            &cfg.reward,
+            data,
+            &mut stream(cfg.seed, 1),
+            device,
+            &mut progress,
+        );
+        let dynamics = dynamics
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        (reward, dynamics)
+    });
+    let (reward, reward_report) = reward?;
+    let (dynamics, dynamics_report) = dynamics?;
     Ok(Pretrained {
         reward_hat: reward.valid(),
         dynamics_hat: dynamics.valid(),

@@ -3,10 +3,12 @@
 
 mod common;
 
+use burn::module::Module;
 use mcp_learner::checkpoint::{load_pretrained, save_pretrained};
 use mcp_learner::data::TrainData;
 use mcp_learner::device::{inference_device, training_device};
 use mcp_learner::dynamics_mle::dynamics_mle;
+use mcp_learner::mcp::{module_bytes, stream};
 use mcp_learner::progress::Quiet;
 use mcp_learner::reward_mle::reward_mle;
 use mcp_learner::snapshot::{Actor, make_snapshot};
@@ -101,6 +103,36 @@ fn trained(seed: u64) -> (LearnerConfig, TrainData, mcp_learner::Pretrained) {
     let cfg = small_config();
     let hat = pretrain(&cfg, &data, &training_device(), &mut Quiet).unwrap();
     (cfg, data, hat)
+}
+
+#[test]
+fn pretraining_side_by_side_gives_the_models_of_one_fit_after_the_other() {
+    let (cfg, data, hat) = trained(5);
+    let dev = training_device();
+    let (reward, _) = reward_mle(
+        &cfg.reward,
+        &data,
+        &mut stream(cfg.seed, 1),
+        &dev,
+        &mut Quiet,
+    )
+    .unwrap();
+    let (dynamics, _) = dynamics_mle(
+        &cfg.dynamics,
+        &data,
+        &mut stream(cfg.seed, 2),
+        &dev,
+        &mut Quiet,
+    )
+    .unwrap();
+    assert!(
+        module_bytes(&hat.reward_hat).unwrap() == module_bytes(&reward.valid()).unwrap(),
+        "r̂ differs from a fit on its own"
+    );
+    assert!(
+        module_bytes(&hat.dynamics_hat).unwrap() == module_bytes(&dynamics.valid()).unwrap(),
+        "P̂ differs from a fit on its own"
+    );
 }
 
 #[test]
