@@ -104,6 +104,16 @@ fn generation_is_deterministic_validated_and_summarised() {
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(p("a.npz") + ".json").unwrap()).unwrap();
     assert_eq!(meta["episodes_detail"].as_array().unwrap().len(), 6);
+    // Lever-pull's stop-short episodes halt before the pull (its own stop range).
+    assert_eq!(meta["stop_range"], serde_json::json!([10, 65]));
+    for e in meta["episodes_detail"].as_array().unwrap() {
+        if let Some(at) = e["stop_at"].as_u64() {
+            assert!(
+                (10..65).contains(&at),
+                "stop_at {at} outside lever-pull's range: {e}"
+            );
+        }
+    }
 
     for name in ["p1.npz", "p2.npz"] {
         let out = ok(&[

@@ -48,13 +48,24 @@ DEFAULT_WEIGHTS = {
 # +9.3), and sweep's BC reached 76.7 % (+12.0): more stop-short episodes (the arm halts on the
 # way and holds still, many steps at a few states, which BC copies and Oracle learns to avoid)
 # and fewer always-successful ones separate methods (docs/RESULTS.md, "Does each dataset
-# separate methods?").
+# separate methods?"). Lever-pull is tuned for the opposite reason: its reward pays a hand
+# held near the lever more than a successful pull (stop-short episodes that halt before the
+# pull return ~920, successful experts ~765), and every mode that misleads BC there (other
+# task, delayed) misleads Oracle-IQL as much; so its data is mostly expert and stop-short,
+# without delayed episodes, where a standard IQL reaches what it should (docs/RESULTS.md,
+# "Lever-pull: a generator round").
 TASK_WEIGHTS = {
     "button-press-topdown": {"expert": 0.15, "other_task": 0.15, "biased": 0.05, "stop_short": 0.35, "delayed": 0.15, "random": 0.15},
     "button-press-topdown-wall": {"expert": 0.15, "other_task": 0.15, "biased": 0.05, "stop_short": 0.35, "delayed": 0.15, "random": 0.15},
     "sweep": {"expert": 0.25, "other_task": 0.15, "biased": 0.1, "stop_short": 0.3, "delayed": 0.1, "random": 0.1},
+    "lever-pull": {"expert": 0.5, "other_task": 0.03, "biased": 0.05, "stop_short": 0.3, "delayed": 0.0, "random": 0.12},
     "box-close": {"expert": 0.5, "other_task": 0.15, "biased": 0.1, "stop_short": 0.1, "delayed": 0.05, "random": 0.1},
 }
+# Where a stop-short episode's hand halts: uniform in [lo, hi) steps. Lever-pull's expert
+# has pulled the lever by step ~70, so the default range let half its stop-short episodes
+# succeed; stopping before that makes them the near-miss they are meant to be.
+DEFAULT_STOP_RANGE = (10, 120)
+TASK_STOP_RANGE = {"lever-pull": (10, 65)}
 # Experts whose motion looks purposeful in any task's scene.
 DISTRACTORS = [
     "reach", "push", "drawer-close", "door-open", "button-press", "window-close",
@@ -91,6 +102,9 @@ class Config:
         if total <= 0:
             raise SystemExit("mode weights sum to zero")
         self.probs = np.array([self.weights[m] / total for m in MODES])
+        self.stop_range = tuple(args.stop_range or TASK_STOP_RANGE.get(base, DEFAULT_STOP_RANGE))
+        if not 0 <= self.stop_range[0] < self.stop_range[1]:
+            raise SystemExit(f"--stop-range {self.stop_range}: need 0 ≤ LO < HI")
 
 
 _WORKER = {}
@@ -133,7 +147,7 @@ def run_episode(job):
     if mode == "biased":
         bias[:3] = rng.uniform(-0.6, 0.6, size=3)
         detail["bias"] = [round(float(b), 3) for b in bias[:3]]
-    stop_at = int(rng.integers(10, 120)) if mode == "stop_short" else None
+    stop_at = int(rng.integers(*cfg.stop_range)) if mode == "stop_short" else None
     delay = int(rng.integers(3, 11)) if mode == "delayed" else 0
     if stop_at is not None:
         detail["stop_at"] = stop_at
@@ -194,6 +208,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--noise-max", type=float, default=1.0, help="expert noise std at the start")
     ap.add_argument("--noise-min", type=float, default=0.1, help="expert noise std at the end")
+    ap.add_argument("--stop-range", type=int, nargs=2, metavar=("LO", "HI"), help="steps at which stop-short episodes halt, uniform in [LO, HI) (default: per task)")
     ap.add_argument("--mode-weights", nargs="*", metavar="MODE=W", help=f"override mode weights (modes: {', '.join(MODES)})")
     args = ap.parse_args(argv)
     if args.episodes < 1:
@@ -259,6 +274,7 @@ def main(argv=None) -> int:
         "episode_success": done_success / cfg.episodes,
         "modes": modes,
         "mode_weights": cfg.weights,
+        "stop_range": list(cfg.stop_range),
         "noise_max": cfg.noise_max,
         "noise_min": cfg.noise_min,
         "seconds": time.time() - t0,
