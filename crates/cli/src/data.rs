@@ -35,6 +35,10 @@ pub struct GenDataArgs {
     /// (modes: expert, other_task, biased, stop_short, delayed, random).
     #[arg(long, num_args = 1..)]
     mode_weights: Vec<String>,
+    /// Steps at which stop-short episodes halt, uniform in [LO, HI) (default: the task's;
+    /// 10–120, lever-pull 10–65).
+    #[arg(long, num_args = 2, value_names = ["LO", "HI"])]
+    stop_range: Vec<u32>,
 }
 
 pub fn gen_data(a: GenDataArgs) -> Result<()> {
@@ -57,6 +61,10 @@ pub fn gen_data(a: GenDataArgs) -> Result<()> {
     if !a.mode_weights.is_empty() {
         args.push("--mode-weights".into());
         args.extend(a.mode_weights.iter().cloned());
+    }
+    if !a.stop_range.is_empty() {
+        args.push("--stop-range".into());
+        args.extend(a.stop_range.iter().map(u32::to_string));
     }
     let bar = ProgressBar::new(u64::from(a.episodes)).with_style(
         ProgressStyle::with_template(

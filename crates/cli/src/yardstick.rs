@@ -391,8 +391,10 @@ pub fn yardstick(a: YardstickArgs) -> Result<()> {
     entry.insert("separates".into(), json!(separates));
     entry.insert("data_success_in_band".into(), json!(in_band));
     // What the data was made with (its generator's record), not what this call asked for.
-    let weights = generated_with.and_then(|r| r.get("mode_weights").cloned());
-    entry.insert("mode_weights".into(), weights.unwrap_or(Value::Null));
+    for key in ["mode_weights", "stop_range"] {
+        let made_with = generated_with.as_ref().and_then(|r| r.get(key).cloned());
+        entry.insert(key.into(), made_with.unwrap_or(Value::Null));
+    }
     entry.insert("set".into(), json!(a.set));
     entry.insert("steps".into(), json!(a.steps));
     entry.insert("wall_s".into(), json!(t0.elapsed().as_secs_f64()));

@@ -86,6 +86,9 @@ fn generation_is_deterministic_validated_and_summarised() {
         "6",
         "--seed",
         "6",
+        "--stop-range",
+        "20",
+        "30",
         "--out",
         &p("c.npz"),
     ]);
@@ -114,6 +117,10 @@ fn generation_is_deterministic_validated_and_summarised() {
             );
         }
     }
+
+    let meta_c: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("c.npz") + ".json").unwrap()).unwrap();
+    assert_eq!(meta_c["stop_range"], serde_json::json!([20, 30]));
 
     for name in ["p1.npz", "p2.npz"] {
         let out = ok(&[
