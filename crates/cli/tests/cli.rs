@@ -107,20 +107,19 @@ fn generation_is_deterministic_validated_and_summarised() {
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(p("a.npz") + ".json").unwrap()).unwrap();
     assert_eq!(meta["episodes_detail"].as_array().unwrap().len(), 6);
-    // Lever-pull's stop-short episodes halt before the pull (its own stop range).
-    assert_eq!(meta["stop_range"], serde_json::json!([10, 65]));
-    for e in meta["episodes_detail"].as_array().unwrap() {
-        if let Some(at) = e["stop_at"].as_u64() {
-            assert!(
-                (10..65).contains(&at),
-                "stop_at {at} outside lever-pull's range: {e}"
-            );
-        }
-    }
+    assert_eq!(meta["stop_range"], serde_json::json!([10, 120]));
 
     let meta_c: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(p("c.npz") + ".json").unwrap()).unwrap();
     assert_eq!(meta_c["stop_range"], serde_json::json!([20, 30]));
+    for e in meta_c["episodes_detail"].as_array().unwrap() {
+        if let Some(at) = e["stop_at"].as_u64() {
+            assert!(
+                (20..30).contains(&at),
+                "stop_at {at} outside --stop-range 20 30: {e}"
+            );
+        }
+    }
 
     for name in ["p1.npz", "p2.npz"] {
         let out = ok(&[

@@ -48,24 +48,21 @@ DEFAULT_WEIGHTS = {
 # +9.3), and sweep's BC reached 76.7 % (+12.0): more stop-short episodes (the arm halts on the
 # way and holds still, many steps at a few states, which BC copies and Oracle learns to avoid)
 # and fewer always-successful ones separate methods (docs/RESULTS.md, "Does each dataset
-# separate methods?"). Lever-pull is tuned for the opposite reason: its reward pays a hand
-# held near the lever more than a successful pull (stop-short episodes that halt before the
-# pull return ~920, successful experts ~765), and every mode that misleads BC there (other
-# task, delayed) misleads Oracle-IQL as much; so its data is mostly expert and stop-short,
-# without delayed episodes, where a standard IQL reaches what it should (docs/RESULTS.md,
-# "Lever-pull: a generator round").
+# separate methods?"). Lever-pull keeps the defaults: its reward pays a hand held near the
+# lever more than a successful pull, and every mode that misleads BC there (other task,
+# delayed) misleads Oracle-IQL as much, so no mix both separates methods and lets Oracle
+# reach 80 % (a round of seven mixes: docs/RESULTS.md, "Lever-pull: a generator round").
 TASK_WEIGHTS = {
     "button-press-topdown": {"expert": 0.15, "other_task": 0.15, "biased": 0.05, "stop_short": 0.35, "delayed": 0.15, "random": 0.15},
     "button-press-topdown-wall": {"expert": 0.15, "other_task": 0.15, "biased": 0.05, "stop_short": 0.35, "delayed": 0.15, "random": 0.15},
     "sweep": {"expert": 0.25, "other_task": 0.15, "biased": 0.1, "stop_short": 0.3, "delayed": 0.1, "random": 0.1},
-    "lever-pull": {"expert": 0.5, "other_task": 0.03, "biased": 0.05, "stop_short": 0.3, "delayed": 0.0, "random": 0.12},
     "box-close": {"expert": 0.5, "other_task": 0.15, "biased": 0.1, "stop_short": 0.1, "delayed": 0.05, "random": 0.1},
 }
-# Where a stop-short episode's hand halts: uniform in [lo, hi) steps. Lever-pull's expert
-# has pulled the lever by step ~70, so the default range let half its stop-short episodes
-# succeed; stopping before that makes them the near-miss they are meant to be.
+# Where a stop-short episode's hand halts: uniform in [lo, hi) steps (`--stop-range`).
+# Lever-pull's expert has pulled the lever by step ~70, so with the default range half its
+# stop-short episodes succeed; 10–65 makes them the near-miss they are meant to be.
 DEFAULT_STOP_RANGE = (10, 120)
-TASK_STOP_RANGE = {"lever-pull": (10, 65)}
+TASK_STOP_RANGE = {}
 # Experts whose motion looks purposeful in any task's scene.
 DISTRACTORS = [
     "reach", "push", "drawer-close", "door-open", "button-press", "window-close",
