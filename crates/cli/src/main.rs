@@ -20,6 +20,43 @@ use anyhow::Result;
 /// mapped memory (docs/RESULTS.md, learner throughput).
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// mimalloc v3's `mi_option_purge_delay` (its `mi_option_e`) and that option's default
+/// (`src/options.c`: 1000 ms).
+const MI_OPTION_PURGE_DELAY: std::ffi::c_int = 15;
+const MI_PURGE_DELAY_DEFAULT_MS: std::ffi::c_long = 1000;
+
+#[allow(unsafe_code)]
+mod mi {
+    unsafe extern "C" {
+        // Both are plain getters/setters of mimalloc's option table, linked in by
+        // libmimalloc-sys; any option index and value are valid arguments.
+        pub safe fn mi_option_get(option: std::ffi::c_int) -> std::ffi::c_long;
+        pub safe fn mi_option_set(option: std::ffi::c_int, value: std::ffi::c_long);
+    }
+}
+
+/// Keep freed pages in the process. By default mimalloc hands pages back to the OS a second
+/// after they empty; a learner step frees and re-allocates its activations, so the kernel
+/// zeroed re-faulted pages for a third of every MCP step (perf: `clear_page_erms`), and the
+/// main job's loop ran at 20 steps/s instead of 30 (docs/RESULTS.md). The cost is that a
+/// process stays at its peak footprint. `MIMALLOC_PURGE_DELAY` in the environment wins; an
+/// option table that does not look like mimalloc v3's is left alone, with a warning.
+fn keep_freed_pages() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_some() {
+        return;
+    }
+    let now = mi::mi_option_get(MI_OPTION_PURGE_DELAY);
+    if now != MI_PURGE_DELAY_DEFAULT_MS {
+        tracing::warn!(
+            value = now,
+            "mimalloc option {MI_OPTION_PURGE_DELAY} is not purge_delay's default; \
+             leaving the allocator's purging as it is"
+        );
+        return;
+    }
+    mi::mi_option_set(MI_OPTION_PURGE_DELAY, -1);
+}
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -110,6 +147,7 @@ fn main() -> Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
+    keep_freed_pages();
     match Cli::parse().command {
         Command::GenData(a) => data::gen_data(a),
         Command::GenPrefs(a) => data::gen_prefs(a),
@@ -130,5 +168,24 @@ fn main() -> Result<()> {
         Command::BenchLearner(a) => learner_bench::bench_learner(a),
         Command::Summarize(a) => summarize::summarize(a),
         Command::Yardstick(a) => yardstick::yardstick(a),
+    }
+}
+
+#[cfg(test)]
+mod allocator_tests {
+    use super::*;
+
+    #[test]
+    fn the_purge_option_is_mimallocs_purge_delay_and_is_switched_off() {
+        if std::env::var_os("MIMALLOC_PURGE_DELAY").is_some() {
+            return; // the environment decides; nothing of ours to check
+        }
+        // Index 15 holds purge_delay's default (1000 ms): the table is v3's.
+        assert_eq!(
+            mi::mi_option_get(MI_OPTION_PURGE_DELAY),
+            MI_PURGE_DELAY_DEFAULT_MS
+        );
+        keep_freed_pages();
+        assert_eq!(mi::mi_option_get(MI_OPTION_PURGE_DELAY), -1);
     }
 }
