@@ -2,7 +2,7 @@
 # The main job, through the real distributed pipeline on one machine:
 #   data + 1000 preferences → router → recorder + two evaluator nodes + MCP learner
 #   → live table (mcp watch) → the run's score and its learning-curve plot.
-# Defaults are a reduced budget for a 2-core CPU (~16 min after the build): 15 000 MCP steps,
+# Defaults are a reduced budget for a 2-core CPU (~11 min after the build): 15 000 MCP steps,
 # reward MLE 100 epochs, dynamics MLE ≤ 10 epochs, an evaluation of 50 episodes every 1 500
 # steps. `--paper` uses the paper's settings (100 000 steps, full pre-training, 100 episodes
 # every 5 000 steps; hours on a CPU). Safe to run again: the data is regenerated identically
@@ -34,7 +34,7 @@ if [ "$PAPER" = 1 ]; then
     PRETRAIN=()
 else
     # 25 reset seeds per evaluation, each played with the mean action and sampled: the 50
-    # plays that 50 one-mode episodes were, so the job keeps its ~10 minutes on 2 cores.
+    # plays that 50 one-mode episodes were, so the job keeps its ~11 minutes on 2 cores.
     STEPS=${STEPS:-15000}; EVERY=${EVERY:-1500}; EPISODES_EVAL=${EPISODES_EVAL:-25}
     PRETRAIN=(--set reward.epochs=100 --set dynamics.max_epochs=10)
 fi
