@@ -283,6 +283,17 @@ fn children(pid: u32) -> Vec<u32> {
         .collect()
 }
 
+/// Whether this process ignores SIGINT (`SigIgn` in `/proc/self/status`, bit 1 = signal 2).
+fn sigint_ignored_here() -> bool {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let mask = status
+        .lines()
+        .find_map(|l| l.strip_prefix("SigIgn:"))
+        .map(|m| u64::from_str_radix(m.trim(), 16).unwrap())
+        .unwrap();
+    mask & (1 << 1) != 0
+}
+
 #[test]
 fn ctrl_c_on_the_parent_leaves_no_workers_behind() {
     let dir = tempfile::tempdir().unwrap();
@@ -311,9 +322,18 @@ fn ctrl_c_on_the_parent_leaves_no_workers_behind() {
         std::thread::sleep(std::time::Duration::from_millis(100));
     };
     std::thread::sleep(std::time::Duration::from_secs(2));
+    // A shell without job control starts background jobs with SIGINT ignored, and the
+    // parent inherits that from us: there Ctrl-C cannot reach it, so stop it the other
+    // way a terminal does (the workers' side, what this test checks, is the same).
+    let signal = if sigint_ignored_here() {
+        eprintln!("SIGINT is ignored in this test process (inherited); sending SIGTERM");
+        "-TERM"
+    } else {
+        "-INT"
+    };
     assert!(
         Command::new("kill")
-            .args(["-INT", &pid.to_string()])
+            .args([signal, &pid.to_string()])
             .status()
             .unwrap()
             .success()
