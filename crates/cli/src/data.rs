@@ -35,8 +35,7 @@ pub struct GenDataArgs {
     /// (modes: expert, other_task, biased, stop_short, delayed, random).
     #[arg(long, num_args = 1..)]
     mode_weights: Vec<String>,
-    /// Steps at which stop-short episodes halt, uniform in [LO, HI) (default: the task's;
-    /// 10–120, lever-pull 10–65).
+    /// Steps at which stop-short episodes halt, uniform in [LO, HI) (default: 10 120).
     #[arg(long, num_args = 2, value_names = ["LO", "HI"])]
     stop_range: Vec<u32>,
 }

@@ -62,7 +62,6 @@ TASK_WEIGHTS = {
 # Lever-pull's expert has pulled the lever by step ~70, so with the default range half its
 # stop-short episodes succeed; 10–65 makes them the near-miss they are meant to be.
 DEFAULT_STOP_RANGE = (10, 120)
-TASK_STOP_RANGE = {}
 # Experts whose motion looks purposeful in any task's scene.
 DISTRACTORS = [
     "reach", "push", "drawer-close", "door-open", "button-press", "window-close",
@@ -99,7 +98,7 @@ class Config:
         if total <= 0:
             raise SystemExit("mode weights sum to zero")
         self.probs = np.array([self.weights[m] / total for m in MODES])
-        self.stop_range = tuple(args.stop_range or TASK_STOP_RANGE.get(base, DEFAULT_STOP_RANGE))
+        self.stop_range = tuple(args.stop_range or DEFAULT_STOP_RANGE)
         if not 0 <= self.stop_range[0] < self.stop_range[1]:
             raise SystemExit(f"--stop-range {self.stop_range}: need 0 ≤ LO < HI")
 
@@ -205,7 +204,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--noise-max", type=float, default=1.0, help="expert noise std at the start")
     ap.add_argument("--noise-min", type=float, default=0.1, help="expert noise std at the end")
-    ap.add_argument("--stop-range", type=int, nargs=2, metavar=("LO", "HI"), help="steps at which stop-short episodes halt, uniform in [LO, HI) (default: per task)")
+    ap.add_argument("--stop-range", type=int, nargs=2, metavar=("LO", "HI"), help="steps at which stop-short episodes halt, uniform in [LO, HI) (default: 10 120)")
     ap.add_argument("--mode-weights", nargs="*", metavar="MODE=W", help=f"override mode weights (modes: {', '.join(MODES)})")
     args = ap.parse_args(argv)
     if args.episodes < 1:
