@@ -125,14 +125,23 @@ fn pretraining_side_by_side_gives_the_models_of_one_fit_after_the_other() {
         &mut Quiet,
     )
     .unwrap();
-    assert!(
-        module_bytes(&hat.reward_hat).unwrap() == module_bytes(&reward.valid()).unwrap(),
-        "r̂ differs from a fit on its own"
-    );
-    assert!(
-        module_bytes(&hat.dynamics_hat).unwrap() == module_bytes(&dynamics.valid()).unwrap(),
-        "P̂ differs from a fit on its own"
-    );
+    for (what, side_by_side, alone) in [
+        (
+            "r̂",
+            module_bytes(&hat.reward_hat),
+            module_bytes(&reward.valid()),
+        ),
+        (
+            "P̂",
+            module_bytes(&hat.dynamics_hat),
+            module_bytes(&dynamics.valid()),
+        ),
+    ] {
+        assert!(
+            side_by_side.unwrap() == alone.unwrap(),
+            "{what} differs from a fit on its own"
+        );
+    }
 }
 
 #[test]
