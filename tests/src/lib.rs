@@ -69,9 +69,15 @@ pub struct Proc(pub Child);
 
 impl Proc {
     pub fn spawn(args: &[&str], log: &Path) -> Self {
+        let mut cmd = mcp();
+        cmd.args(args);
+        Self::spawn_cmd(cmd, log)
+    }
+
+    /// Starts `cmd` with its stdout and stderr going to `log`.
+    pub fn spawn_cmd(mut cmd: Command, log: &Path) -> Self {
         let f = std::fs::File::create(log).unwrap();
-        let child = mcp()
-            .args(args)
+        let child = cmd
             .stdout(Stdio::from(f.try_clone().unwrap()))
             .stderr(Stdio::from(f))
             .spawn()
@@ -146,12 +152,21 @@ impl Drop for Proc {
 /// A router on a fresh loopback port; returns the process and its endpoint.
 pub fn router(dir: &Path) -> (Proc, String) {
     let port = free_port();
+    (
+        router_at(port, &dir.join("router.log")),
+        format!("tcp/127.0.0.1:{port}"),
+    )
+}
+
+/// A router listening on loopback `port` (e.g. one restarted where another was killed),
+/// once it accepts connections.
+pub fn router_at(port: u16, log: &Path) -> Proc {
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let p = Proc::spawn(&["router", "--listen", &endpoint], &dir.join("router.log"));
+    let p = Proc::spawn(&["router", "--listen", &endpoint], log);
     wait_until(Duration::from_secs(20), || {
         std::net::TcpStream::connect(("127.0.0.1", port)).is_ok()
     });
-    (p, endpoint)
+    p
 }
 
 pub fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) {

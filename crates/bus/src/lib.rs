@@ -118,10 +118,62 @@ pub fn open_client(endpoint: &str) -> Result<zenoh::Session> {
         })
 }
 
-/// A learner's connection: publishes snapshots and metrics, and serves its snapshot store.
+/// A learner's connection: publishes snapshots and metrics, and serves its snapshot store
+/// and its latest metrics. When the router link comes back after a loss it re-publishes the
+/// latest metrics and the scheduled snapshots written since [`resend_cutoff_ms`], so nodes
+/// that stayed connected get what the outage swallowed (nodes that reconnect ask the store).
 pub struct Bus {
     session: zenoh::Session,
+    shared: Arc<Shared>,
     stores: Vec<(Arc<AtomicBool>, std::thread::JoinHandle<()>)>,
+    queryables: Vec<zenoh::query::Queryable<()>>,
+    _link: LinkWatch,
+}
+
+/// What the link watcher re-sends after a reconnection.
+#[derive(Default)]
+struct Shared {
+    /// The latest metrics message, encoded.
+    metrics: std::sync::Mutex<Option<(String, Vec<u8>)>>,
+    /// The served stores: (run, directory of `step-N.snap` files).
+    stores: std::sync::Mutex<Vec<(Id, PathBuf)>>,
+}
+
+impl Shared {
+    fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+        m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Re-publishes the latest metrics and the scheduled snapshots written since `cutoff_ms`.
+    fn resend(&self, session: &zenoh::Session, cutoff_ms: u64) -> usize {
+        let mut sent = 0;
+        let stores = Self::lock(&self.stores).clone();
+        for (run, dir) in stores {
+            for (step, path) in stored_snapshots(&dir) {
+                let recent = std::fs::metadata(&path)
+                    .and_then(|m| m.modified())
+                    .ok()
+                    .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                    .is_none_or(|d| d.as_millis() as u64 >= cutoff_ms);
+                let Ok(bytes) = std::fs::read(&path) else {
+                    continue;
+                };
+                if !recent || !codec::decode::<PolicySnapshot>(&bytes).is_ok_and(|s| s.scheduled) {
+                    continue;
+                }
+                match put_reliable(session, &keys::snapshot(&run, Some(step)), bytes) {
+                    Ok(()) => sent += 1,
+                    Err(e) => tracing::warn!("re-publishing snapshot {run}@{step}: {e}"),
+                }
+            }
+        }
+        if let Some((key, bytes)) = Self::lock(&self.metrics).clone()
+            && let Err(e) = put_reliable(session, &key, bytes)
+        {
+            tracing::warn!("re-publishing metrics: {e}");
+        }
+        sent
+    }
 }
 
 impl std::fmt::Debug for Bus {
@@ -134,9 +186,29 @@ impl std::fmt::Debug for Bus {
 
 impl Bus {
     pub fn connect(endpoint: &str) -> Result<Self> {
+        let session = open_client(endpoint)?;
+        let shared = Arc::new(Shared::default());
+        let link = {
+            let (shared, s) = (shared.clone(), session.clone());
+            watch_link(&session, move |ev| match ev {
+                LinkEvent::Lost => tracing::warn!(
+                    "learner lost the router; training goes on, and what is published meanwhile is re-sent when it is back"
+                ),
+                LinkEvent::Regained { lost_unix_ms } => {
+                    let n = shared.resend(&s, resend_cutoff_ms(lost_unix_ms));
+                    tracing::warn!(
+                        snapshots = n,
+                        "learner reconnected to the router: re-published recent snapshots and the latest metrics"
+                    );
+                }
+            })?
+        };
         Ok(Self {
-            session: open_client(endpoint)?,
+            session,
+            shared,
             stores: Vec::new(),
+            queryables: Vec::new(),
+            _link: link,
         })
     }
 
@@ -154,16 +226,33 @@ impl Bus {
         )
     }
 
-    /// Put training metrics as JSON on `run/{run}/metrics`.
+    /// Put training metrics as JSON on `run/{run}/metrics` (and keep them, to answer queries
+    /// and to re-send after a reconnection).
     pub fn publish_metrics(&self, m: &TrainingMetrics) -> Result<()> {
         let key = keys::metrics(&m.run_id);
-        put_reliable(&self.session, &key, codec::encode_json(m)?)
+        let bytes = codec::encode_json(m)?;
+        *Shared::lock(&self.shared.metrics) = Some((key.clone(), bytes.clone()));
+        put_reliable(&self.session, &key, bytes)
     }
 
     /// Answer queries on `run/{run}/snapshot/*` from the `.snap` files in `dir` (file names
-    /// `step-NNNNNNNNN.snap`), so an evaluator that joins late can fetch what it missed. Only
-    /// scheduled snapshots are answered.
+    /// `step-NNNNNNNNN.snap`), so an evaluator that joins late or reconnects can fetch what
+    /// it missed, and on `run/{run}/metrics` with the latest metrics. Only scheduled
+    /// snapshots are answered.
     pub fn serve_store(&mut self, run: &Id, dir: PathBuf) -> Result<()> {
+        Shared::lock(&self.shared.stores).push((run.clone(), dir.clone()));
+        let metrics = self.shared.clone();
+        self.queryables.push(declare_queryable(
+            &self.session,
+            &keys::metrics(run),
+            move |q| {
+                if let Some((key, bytes)) = Shared::lock(&metrics.metrics).clone()
+                    && let Err(e) = q.reply(key.clone(), bytes).wait()
+                {
+                    tracing::warn!(%key, "metrics reply failed: {e}");
+                }
+            },
+        )?);
         let key = keys::snapshot(run, None);
         let queryable = self
             .session
@@ -213,11 +302,101 @@ impl Bus {
             stop.store(true, Ordering::Relaxed);
             let _ = h.join();
         }
+        self.queryables.clear();
         self.session
             .close()
             .wait()
             .map_err(|e| BusError::op("close", String::new(), e))
     }
+}
+
+/// A change in a client session's connection to its router.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinkEvent {
+    /// No router is connected any more: it died, or the network lost it for zenoh's lease.
+    Lost,
+    /// A router is connected again after a loss detected at `lost_unix_ms`. zenoh restores
+    /// the session's subscriptions, queryables and liveliness tokens by itself, but nothing
+    /// published while the link was down (nor in the lease before the loss was noticed)
+    /// arrived: both sides re-send and re-ask, see [`resend_cutoff_ms`].
+    Regained { lost_unix_ms: u64 },
+}
+
+/// How far before a detected loss a node re-sends what it published: zenoh's 10 s lease
+/// (a silent network loss is noticed only when it expires) plus slack.
+pub const RESEND_MARGIN_MS: u64 = 15_000;
+
+/// Messages published at or after this time (Unix ms) may be lost with the link lost at
+/// `lost_unix_ms`.
+pub fn resend_cutoff_ms(lost_unix_ms: u64) -> u64 {
+    lost_unix_ms.saturating_sub(RESEND_MARGIN_MS)
+}
+
+/// Follows a session's router connection; stops when dropped.
+#[derive(Debug)]
+pub struct LinkWatch {
+    stop: Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for LinkWatch {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// How often [`watch_link`] looks at the session's routers.
+const LINK_POLL: std::time::Duration = std::time::Duration::from_millis(200);
+
+fn connected_router(session: &zenoh::Session) -> Option<zenoh::session::ZenohId> {
+    session.info().routers_zid().wait().next()
+}
+
+/// Whether `session` (a client) is connected to a router right now.
+pub fn is_linked(session: &zenoh::Session) -> bool {
+    connected_router(session).is_some()
+}
+
+/// Calls `f` on every [`LinkEvent`] of `session` (a client): polls the routers it is
+/// connected to every 200 ms on a thread of its own. A router restarted between two polls
+/// has a new id, and reads as a loss followed by a regain.
+pub fn watch_link(
+    session: &zenoh::Session,
+    f: impl Fn(LinkEvent) + Send + 'static,
+) -> Result<LinkWatch> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let (flag, session) = (stop.clone(), session.clone());
+    let handle = std::thread::Builder::new()
+        .name("link-watch".into())
+        .spawn(move || {
+            let mut last = connected_router(&session);
+            let mut lost_at = last.is_none().then(unix_ms);
+            while !flag.load(Ordering::Relaxed) {
+                std::thread::sleep(LINK_POLL);
+                let now = connected_router(&session);
+                if now == last {
+                    continue;
+                }
+                if last.is_some() {
+                    f(LinkEvent::Lost);
+                    lost_at = Some(unix_ms().saturating_sub(LINK_POLL.as_millis() as u64));
+                }
+                if now.is_some() {
+                    f(LinkEvent::Regained {
+                        lost_unix_ms: lost_at.take().unwrap_or_else(unix_ms),
+                    });
+                }
+                last = now;
+            }
+        })
+        .map_err(|e| BusError::op("spawn", "link-watch", e))?;
+    Ok(LinkWatch {
+        stop,
+        handle: Some(handle),
+    })
 }
 
 /// `(step, path)` of every `step-N.snap` in `dir`, by step.

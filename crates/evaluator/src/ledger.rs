@@ -16,6 +16,15 @@
 //!    10 s lease), its claims vanish and its snapshots are open again: whoever is idle next
 //!    takes them. An evaluator that shuts down cleanly publishes `Release` first.
 //!
+//! 5. When this evaluator loses the router it proposes and settles nothing until the link is
+//!    back and a rejoin grace has passed (peers reconnect seconds apart). Every token
+//!    vanishes when the router does, so after a peer's token vanished it also waits a
+//!    moment before taking that peer's snapshots, until it knows whose link went. On reconnection
+//!    it re-publishes its live claims and the results it finished since
+//!    [`resend_cutoff_ms`](mcp_bus::resend_cutoff_ms) (they may have gone nowhere), and asks
+//!    again for everyone's results, claims and stored snapshots. Whenever a peer appears it
+//!    re-publishes its live claims, so a peer that rejoins first learns what is taken.
+//!
 //! Each scheduled snapshot is therefore evaluated exactly once, unless two claims cross
 //! while the bus takes longer than the claim window to deliver them; the recorder then keeps
 //! the first result and logs the duplicate. Work spreads because only idle evaluators
@@ -261,6 +270,17 @@ impl Ledger {
             .collect()
     }
 
+    /// This evaluator's own results that finished at or after `cutoff_unix_ms` (re-sent after
+    /// a reconnection: they may have been published into a dead link).
+    pub fn my_results_since(&self, cutoff_unix_ms: u64) -> Vec<&EvalResult> {
+        self.results()
+            .filter(|r| {
+                r.evaluator_id == self.me
+                    && r.started_unix_ms + (r.wall_s * 1000.0) as u64 >= cutoff_unix_ms
+            })
+            .collect()
+    }
+
     /// Every result seen (answered to late joiners' queries).
     pub fn results(&self) -> impl Iterator<Item = &EvalResult> {
         self.entries.values().filter_map(|e| e.result.as_ref())
@@ -481,5 +501,49 @@ mod tests {
         let mut unscheduled = (*snap("z", 1)).clone();
         unscheduled.scheduled = false;
         assert!(!l.on_snapshot(Arc::new(unscheduled)));
+    }
+
+    #[test]
+    fn a_rejoining_peer_relearns_claims_and_only_recent_own_results_are_resent() {
+        // A and B both saw snapshot 10; B started it; then the router went away and A saw B
+        // gone, which opened the snapshot in A's view.
+        let (mut a, mut b) = (Ledger::new(id("ev-a")), Ledger::new(id("ev-b")));
+        a.on_alive(id("ev-b"));
+        b.on_alive(id("ev-a"));
+        let key = (id("r"), 10);
+        for l in [&mut a, &mut b] {
+            l.on_snapshot(snap("r", 10));
+        }
+        let p = b.propose(&key, 1);
+        a.on_claim(&p);
+        let (d, started) = b.settle(&key, 2);
+        assert_eq!(d, Settle::Start);
+        a.on_claim(&started);
+        assert_eq!(a.next_open(), None);
+        a.on_gone(&id("ev-b"));
+        assert_eq!(
+            a.next_open(),
+            Some(key.clone()),
+            "B's claim vanished with its token"
+        );
+        // B is back: its re-published live claims close the snapshot again for A.
+        a.on_alive(id("ev-b"));
+        for c in b.my_claims(3) {
+            a.on_claim(&c);
+        }
+        assert_eq!(a.next_open(), None);
+        assert_eq!(a.owner(&key), Some(id("ev-b")));
+        // Results: only B's own, and only those finished since the cutoff, are re-sent.
+        let mut old = result("r", 0, "ev-b");
+        old.started_unix_ms = 1_000;
+        let mut recent = result("r", 10, "ev-b");
+        recent.started_unix_ms = 50_000;
+        let mut others = result("r", 20, "ev-a");
+        others.started_unix_ms = 60_000;
+        for r in [old, recent, others] {
+            b.on_result(r);
+        }
+        let resent: Vec<u64> = b.my_results_since(40_000).iter().map(|r| r.step).collect();
+        assert_eq!(resent, vec![10]);
     }
 }

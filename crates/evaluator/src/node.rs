@@ -34,6 +34,7 @@ enum Event {
     Gone(Id),
     ClaimQuery(Query),
     ResultQuery(Query),
+    Link(mcp_bus::LinkEvent),
     Done {
         key: Key,
         started_unix_ms: u64,
@@ -150,28 +151,35 @@ pub fn run(
     }
     let token = mcp_bus::declare_alive(&session, NodeRole::Evaluator, &me)?;
 
+    let _link = {
+        let tx = tx.clone();
+        mcp_bus::watch_link(&session, move |ev| {
+            let _ = tx.send(Event::Link(ev));
+        })?
+    };
+
     // Catch up: what others already claimed and evaluated, then the snapshots in the stores.
+    let keys = CatchUpKeys {
+        result: result_key,
+        claim: claim_key,
+        snapshot: snap_key,
+        wait: Duration::from_millis(cfg.catch_up_timeout_ms),
+    };
     let mut ledger = Ledger::new(me.clone());
-    let wait = Duration::from_millis(cfg.catch_up_timeout_ms);
-    for (key, bytes) in mcp_bus::query_others(&session, &result_key, wait)? {
-        match mcp_bus::samples::eval_result(&key, &bytes) {
-            Ok(r) => {
+    let before = ledger.pending();
+    for ev in catch_up(&session, &keys, &dropped)? {
+        match ev {
+            Event::Result(r) => {
                 ledger.on_result(r);
             }
-            Err(e) => dropped.drop_msg(&key, e),
+            Event::Claim(c) => ledger.on_claim(&c),
+            Event::Snapshot(s) => {
+                ledger.on_snapshot(s);
+            }
+            _ => {}
         }
     }
-    for (key, bytes) in mcp_bus::query_others(&session, &claim_key, wait)? {
-        match codec::decode::<EvalClaim>(&bytes) {
-            Ok(c) => ledger.on_claim(&c),
-            Err(e) => dropped.drop_msg(&key, e),
-        }
-    }
-    let fetched = mcp_bus::fetch_snapshots_matching(&session, &snap_key, wait)?;
-    let caught_up = fetched
-        .iter()
-        .filter(|s| ledger.on_snapshot(Arc::new((*s).clone())))
-        .count();
+    let caught_up = ledger.pending() - before;
     tracing::info!(evaluator = %me, runs = %run_part, caught_up, "evaluator ready");
 
     // The evaluation thread.
@@ -184,7 +192,6 @@ pub fn run(
             .spawn(move || evaluation_thread(&cfg, &bridge, &job_rx, &tx, &abort))
             .map_err(|e| mcp_bus::BusError::op("spawn", "evaluate", e))?
     };
-    drop(tx);
 
     let mut node = Control {
         cfg,
@@ -194,6 +201,11 @@ pub fn run(
         proposal: None,
         current: None,
         summary: NodeSummary::default(),
+        tx,
+        keys,
+        dropped: dropped.clone(),
+        linked: true,
+        quiet_until: None,
     };
     let outcome = node.control_loop(&rx, &stop);
     // Hand back what we hold, so another evaluator takes it at once.
@@ -224,7 +236,56 @@ struct Control<'a> {
     /// The snapshot being evaluated.
     current: Option<Key>,
     summary: NodeSummary,
+    /// For the catch-up threads after a reconnection.
+    tx: Sender<Event>,
+    keys: CatchUpKeys,
+    dropped: Dropped,
+    /// Connected to the router (ledger protocol rule 5: no claims while not).
+    linked: bool,
+    /// After a reconnection, no proposals before this (peers rejoin seconds apart).
+    quiet_until: Option<Instant>,
 }
+
+/// What the catch-up queries ask for, and how long they wait for answers.
+#[derive(Clone)]
+struct CatchUpKeys {
+    result: String,
+    claim: String,
+    snapshot: String,
+    wait: Duration,
+}
+
+/// Asks the other nodes for the results they hold, the evaluators for their live claims and
+/// the learners' stores for their scheduled snapshots, in that order (so that a snapshot
+/// already evaluated is never proposed).
+fn catch_up(session: &zenoh::Session, k: &CatchUpKeys, dropped: &Dropped) -> Result<Vec<Event>> {
+    let mut out = Vec::new();
+    for (key, bytes) in mcp_bus::query_others(session, &k.result, k.wait)? {
+        match mcp_bus::samples::eval_result(&key, &bytes) {
+            Ok(r) => out.push(Event::Result(r)),
+            Err(e) => dropped.drop_msg(&key, e),
+        }
+    }
+    for (key, bytes) in mcp_bus::query_others(session, &k.claim, k.wait)? {
+        match codec::decode::<EvalClaim>(&bytes) {
+            Ok(c) => out.push(Event::Claim(c)),
+            Err(e) => dropped.drop_msg(&key, e),
+        }
+    }
+    for s in mcp_bus::fetch_snapshots_matching(session, &k.snapshot, k.wait)? {
+        out.push(Event::Snapshot(Arc::new(s)));
+    }
+    Ok(out)
+}
+
+/// How long after a peer's token vanished an evaluator waits before proposing: long enough
+/// for the link watcher to see whether it was this evaluator's own router link that went.
+const PEER_GONE_HOLD: Duration = Duration::from_secs(1);
+
+/// How long after a reconnection an evaluator waits before proposing: zenoh clients retry
+/// a lost router every 1–4 s, so peers that lost it too are back (and have re-published
+/// their claims) within this.
+const REJOIN_GRACE: Duration = Duration::from_secs(5);
 
 impl Control<'_> {
     fn publish_claim(&self, c: &EvalClaim) {
@@ -263,6 +324,7 @@ impl Control<'_> {
                 }
             }
             if let Some((key, at)) = self.proposal.clone()
+                && self.linked
                 && (at.elapsed() >= window || self.ledger.peers() == 0)
             {
                 self.proposal = None;
@@ -277,6 +339,9 @@ impl Control<'_> {
             }
             if self.current.is_none()
                 && self.proposal.is_none()
+                && self.linked
+                && self.quiet_until.is_none_or(|t| Instant::now() >= t)
+                && mcp_bus::is_linked(self.session)
                 && let Some(key) = self.ledger.next_open()
             {
                 let c = self.ledger.propose(&key, unix_ms());
@@ -325,8 +390,25 @@ impl Control<'_> {
             Event::Result(r) => {
                 self.ledger.on_result(r);
             }
-            Event::Alive(id) => self.ledger.on_alive(id),
+            Event::Alive(id) => {
+                // A peer (re)joined: tell it what this evaluator holds (rule 5).
+                if id != *self.ledger.me() {
+                    self.publish_my_claims();
+                }
+                self.ledger.on_alive(id);
+            }
+            Event::Link(ev) => self.on_link(ev),
+            Event::Gone(id) if id == *self.ledger.me() => {
+                // Our own token vanished: the router is gone (the link watcher may not
+                // have noticed yet).
+                if self.linked {
+                    self.on_link(mcp_bus::LinkEvent::Lost);
+                }
+            }
             Event::Gone(id) => {
+                // A peer's token also vanishes when *our* link goes: hold its snapshots
+                // back until the link watcher has had time to tell which it was.
+                self.quiet(PEER_GONE_HOLD);
                 let freed = self.ledger.on_gone(&id);
                 if !freed.is_empty() {
                     tracing::warn!(evaluator = %id, snapshots = ?freed, "evaluator gone; its snapshots are open again");
@@ -382,6 +464,79 @@ impl Control<'_> {
             }
         }
         Ok(())
+    }
+
+    /// No proposals for `d` from now (or longer, if already quiet for longer).
+    fn quiet(&mut self, d: Duration) {
+        let until = Instant::now() + d;
+        self.quiet_until = Some(self.quiet_until.map_or(until, |t| t.max(until)));
+    }
+
+    fn publish_my_claims(&self) {
+        for c in self.ledger.my_claims(unix_ms()) {
+            self.publish_claim(&c);
+        }
+    }
+
+    /// Ledger protocol rule 5: stand still while the router is gone; on its return re-send
+    /// what may have been lost and ask again for what others published meanwhile.
+    fn on_link(&mut self, ev: mcp_bus::LinkEvent) {
+        match ev {
+            mcp_bus::LinkEvent::Lost => {
+                self.linked = false;
+                if let Some((key, _)) = self.proposal.take() {
+                    self.ledger.release(&key, unix_ms());
+                }
+                tracing::warn!(
+                    current = ?self.current,
+                    "evaluator lost the router; proposing nothing until it is back"
+                );
+            }
+            mcp_bus::LinkEvent::Regained { lost_unix_ms } => {
+                self.linked = true;
+                self.quiet(REJOIN_GRACE);
+                self.publish_my_claims();
+                let cutoff = mcp_bus::resend_cutoff_ms(lost_unix_ms);
+                let mine: Vec<EvalResult> = self
+                    .ledger
+                    .my_results_since(cutoff)
+                    .into_iter()
+                    .cloned()
+                    .collect();
+                for r in &mine {
+                    match codec::encode_json(r) {
+                        Ok(b) => {
+                            if let Err(e) = put_reliable(
+                                self.session,
+                                &keys::eval_result(&r.run_id, Some(r.step)),
+                                b,
+                            ) {
+                                tracing::warn!("re-publishing a result: {e}");
+                            }
+                        }
+                        Err(e) => tracing::warn!("encoding a result: {e}"),
+                    }
+                }
+                tracing::warn!(
+                    resent_results = mine.len(),
+                    "evaluator reconnected to the router; catching up on what was missed"
+                );
+                let (session, keys, dropped, tx) = (
+                    self.session.clone(),
+                    self.keys.clone(),
+                    self.dropped.clone(),
+                    self.tx.clone(),
+                );
+                std::thread::spawn(move || match catch_up(&session, &keys, &dropped) {
+                    Ok(events) => {
+                        for ev in events {
+                            let _ = tx.send(ev);
+                        }
+                    }
+                    Err(e) => tracing::warn!("catch-up after reconnection: {e}"),
+                });
+            }
+        }
     }
 
     /// Releases the proposal and the current evaluation (on shutdown).

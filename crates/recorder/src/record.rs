@@ -64,6 +64,7 @@ enum Event {
     Metrics(TrainingMetrics, Vec<u8>),
     Eval(EvalResult, Vec<u8>),
     Query(Query),
+    Regained,
 }
 
 fn metrics_event(key: &str, bytes: Vec<u8>) -> std::result::Result<Event, String> {
@@ -245,21 +246,45 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
         })?
     };
     let _token = mcp_bus::declare_alive(&session, NodeRole::Recorder, &me)?;
-    // Results published while the recorder was down, still held by the evaluators: asked
-    // for on a thread, so the loop below answers queries (from the runs loaded first) at once.
+    // Results published while the recorder was down (or while its router link was), still
+    // held by the evaluators, and the learners' latest metrics: asked for on a thread, so the
+    // loop below answers queries (from the runs loaded first) at once.
     let catch_up = {
-        let (session, key, tx) = (session.clone(), eval_key.clone(), tx.clone());
-        std::thread::spawn(move || {
-            for (k, bytes) in
-                mcp_bus::query_others(&session, &key, Duration::from_secs(2)).unwrap_or_default()
-            {
-                if let Ok(ev) = eval_event(&k, bytes) {
-                    let _ = tx.send(ev);
+        let (session, tx) = (session.clone(), tx.clone());
+        let (eval_key, metrics_key) = (eval_key.clone(), metrics_key.clone());
+        move || {
+            let (session, tx) = (session.clone(), tx.clone());
+            let (eval_key, metrics_key) = (eval_key.clone(), metrics_key.clone());
+            std::thread::spawn(move || {
+                let wait = Duration::from_secs(2);
+                for (key, decode) in [
+                    (&metrics_key, metrics_event as fn(&str, Vec<u8>) -> _),
+                    (&eval_key, eval_event),
+                ] {
+                    for (k, bytes) in mcp_bus::query_others(&session, key, wait).unwrap_or_default()
+                    {
+                        if let Ok(ev) = decode(&k, bytes) {
+                            let _ = tx.send(ev);
+                        }
+                    }
                 }
-            }
-        })
+            })
+        }
     };
-    drop(tx);
+    let mut catch_ups = vec![catch_up()];
+    let _link = {
+        let tx = tx.clone();
+        mcp_bus::watch_link(&session, move |ev| match ev {
+            mcp_bus::LinkEvent::Lost => {
+                tracing::warn!(
+                    "recorder lost the router; it asks again for what it missed once it is back"
+                );
+            }
+            mcp_bus::LinkEvent::Regained { .. } => {
+                let _ = tx.send(Event::Regained);
+            }
+        })?
+    };
     tracing::info!(dir = %cfg.dir.display(), runs = %part, "recorder ready");
 
     let mut views = Views::default();
@@ -300,6 +325,12 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
             Ok(Event::Metrics(m, bytes)) => {
                 let run = m.run_id.clone();
                 open(&run, &mut files, &mut views)?;
+                let repeat = views.run(&run).metrics.as_ref().is_some_and(|old| {
+                    (old.step, &old.phase, old.wall_s) == (m.step, &m.phase, m.wall_s)
+                });
+                if repeat {
+                    continue; // re-sent after a reconnection, or answered to a catch-up
+                }
                 if let Some(f) = files.get_mut(&run) {
                     let p = f.dir.join("metrics.jsonl");
                     f.metrics.write_all(&bytes).map_err(io(&p))?;
@@ -338,6 +369,10 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
                         }
                     }
                 }
+            }
+            Ok(Event::Regained) => {
+                tracing::warn!("recorder reconnected to the router; asking for what it missed");
+                catch_ups.push(catch_up());
             }
             Err(RecvTimeoutError::Timeout) => {}
             Err(RecvTimeoutError::Disconnected) => break,
@@ -378,7 +413,9 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
             break;
         }
     }
-    let _ = catch_up.join();
+    for c in catch_ups {
+        let _ = c.join();
+    }
     // Final plots for anything that changed since the last redraw.
     for (run, f) in &mut files {
         if f.dirty_since.is_some()

@@ -17,10 +17,16 @@ pub struct RunView {
 }
 
 impl RunView {
-    /// Records a result; returns false for a duplicate of a step already evaluated.
+    /// Records a result; returns false for a step already evaluated. A second evaluation of
+    /// the step counts as a duplicate; the same result delivered again (re-sent after a
+    /// reconnection, or answered to a catch-up query) does not.
     pub fn add_eval(&mut self, r: EvalResult) -> bool {
-        if self.evals.contains_key(&r.step) {
-            self.duplicate_evals += 1;
+        if let Some(old) = self.evals.get(&r.step) {
+            let same =
+                (&old.evaluator_id, old.started_unix_ms) == (&r.evaluator_id, r.started_unix_ms);
+            if !same {
+                self.duplicate_evals += 1;
+            }
             return false;
         }
         self.evals.insert(r.step, r);

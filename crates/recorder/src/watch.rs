@@ -226,17 +226,33 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
         NodeRole::Watcher,
         &mcp_bus::default_node_id("watch"),
     )?;
-    // History: results already published (answered by the recorder and the evaluators).
+    // History: results already published (answered by the recorder and the evaluators) and
+    // the learners' latest metrics (answered by the learners).
     let ask_history = |tx: &mpsc::Sender<Event>| {
-        for (key, bytes) in
-            mcp_bus::query_others(&session, &eval_key, Duration::from_secs(2)).unwrap_or_default()
-        {
+        let wait = Duration::from_secs(2);
+        for (key, bytes) in mcp_bus::query_others(&session, &eval_key, wait).unwrap_or_default() {
             if let Ok(r) = decode_eval(&key, &bytes) {
                 let _ = tx.send(Event::Eval(r, bytes));
             }
         }
+        for (key, bytes) in mcp_bus::query_others(&session, &metrics_key, wait).unwrap_or_default()
+        {
+            if let Ok(m) = decode_metrics(&key, &bytes) {
+                let _ = tx.send(Event::Metrics(m, bytes));
+            }
+        }
     };
     ask_history(&tx);
+    // After the router link comes back, ask again: what was published meanwhile is lost.
+    let regained = Arc::new(AtomicBool::new(false));
+    let _link = {
+        let regained = regained.clone();
+        mcp_bus::watch_link(&session, move |ev| {
+            if matches!(ev, mcp_bus::LinkEvent::Regained { .. }) {
+                regained.store(true, Ordering::SeqCst);
+            }
+        })?
+    };
     let mut last_history = Instant::now();
 
     let tty = !cfg.json && std::io::stdout().is_terminal();
@@ -261,11 +277,12 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
         }
         // A run that finished training but lacks results may have had them published before
         // this watcher subscribed (a resumed run, a recorder that was busy): ask again.
-        if last_history.elapsed() >= Duration::from_secs(5)
-            && views
-                .runs
-                .values()
-                .any(|v| v.is_done_training() && !v.is_complete())
+        if regained.swap(false, Ordering::SeqCst)
+            || last_history.elapsed() >= Duration::from_secs(5)
+                && views
+                    .runs
+                    .values()
+                    .any(|v| v.is_done_training() && !v.is_complete())
         {
             last_history = Instant::now();
             ask_history(&tx);

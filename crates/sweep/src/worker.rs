@@ -314,6 +314,19 @@ fn run_trial(
             _ => return failed("subscribing to the run".into()),
         }
     };
+    // What the run published while the router link was down is asked for once it is back.
+    let regained = Arc::new(AtomicBool::new(false));
+    let _link = {
+        let regained = regained.clone();
+        match mcp_bus::watch_link(session, move |ev| {
+            if matches!(ev, mcp_bus::LinkEvent::Regained { .. }) {
+                regained.store(true, Ordering::SeqCst);
+            }
+        }) {
+            Ok(l) => l,
+            Err(e) => return failed(format!("watching the router link: {e}")),
+        }
+    };
     let mut cmd = Command::new(&cfg.mcp_bin);
     cmd.args([
         "train",
@@ -429,6 +442,10 @@ fn run_trial(
                 ));
             }
         }
+        if regained.swap(false, Ordering::SeqCst) {
+            tracing::warn!(%run, "worker reconnected to the router; asking for the run's metrics and results");
+            ask_run(session, &run, &view);
+        }
         let v = view.lock().unwrap_or_else(|p| p.into_inner()).clone();
         if v.is_complete() {
             break Some(TrialOutcome::Done {
@@ -442,14 +459,7 @@ fn run_trial(
             // had them evaluated) are asked for: evaluators and the recorder answer.
             if last_query.elapsed() >= Duration::from_secs(3) {
                 last_query = Instant::now();
-                let key = keys::eval_result(&run, None);
-                for (k, b) in
-                    mcp_bus::query_others(session, &key, Duration::from_secs(2)).unwrap_or_default()
-                {
-                    if let Ok(r) = mcp_bus::samples::eval_result(&k, &b) {
-                        view.lock().unwrap_or_else(|p| p.into_inner()).add_eval(r);
-                    }
-                }
+                ask_run(session, &run, &view);
             }
             let at = *trained_at.get_or_insert_with(Instant::now);
             if at.elapsed() >= cfg.eval_timeout {
@@ -466,6 +476,26 @@ fn run_trial(
     drop(learner);
     drop(subs);
     outcome
+}
+
+/// Asks the learner for the run's latest metrics and the evaluators and the recorder for its
+/// results (those published before this worker subscribed, or while its link was down).
+fn ask_run(session: &zenoh::Session, run: &Id, view: &Mutex<RunView>) {
+    let wait = Duration::from_secs(2);
+    for (k, b) in mcp_bus::query_others(session, &keys::metrics(run), wait).unwrap_or_default() {
+        if let Ok(m) = mcp_bus::samples::metrics(&k, &b) {
+            view.lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .set_metrics(m);
+        }
+    }
+    for (k, b) in
+        mcp_bus::query_others(session, &keys::eval_result(run, None), wait).unwrap_or_default()
+    {
+        if let Ok(r) = mcp_bus::samples::eval_result(&k, &b) {
+            view.lock().unwrap_or_else(|p| p.into_inner()).add_eval(r);
+        }
+    }
 }
 
 #[cfg(test)]
