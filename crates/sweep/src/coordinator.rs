@@ -235,14 +235,9 @@ fn serve(
                             ResultAck::Recorded
                         }
                         Err(reason) => {
-                            // A repeat of a result already recorded is acknowledged as such.
+                            // A repeat of a result already recorded is acknowledged as such
                             // (the ack of the first copy was lost), so the worker stops retrying.
-                            let recorded = state.trials.get(&r.trial_id).is_some_and(|t| {
-                                matches!(&t.status, crate::state::Status::Done { worker, .. } if *worker == r.worker_id)
-                            });
-                            if recorded
-                                && matches!(r.outcome, mcp_proto::msg::TrialOutcome::Done { .. })
-                            {
+                            if state.is_recorded(&r) {
                                 ResultAck::Recorded
                             } else {
                                 ResultAck::Refused { reason }

@@ -79,6 +79,8 @@ pub enum Status {
     },
     Done {
         worker: Id,
+        /// The lease the recorded result came under.
+        lease_id: Id,
         score: f64,
         curve: Vec<(u64, f64)>,
         stochastic_score: f64,
@@ -225,6 +227,7 @@ impl SweepState {
                 let t = self.held(trial, lease_id, "result")?;
                 t.status = Status::Done {
                     worker: worker.clone(),
+                    lease_id: lease_id.clone(),
                     score: *score,
                     curve: curve.clone(),
                     stochastic_score: *stochastic_score,
@@ -358,6 +361,17 @@ impl SweepState {
                 format!("worker {} reported: {reason}", r.worker_id),
             ),
         })
+    }
+
+    /// Whether `r` is a repeat of the result already recorded for its trial (the worker did
+    /// not get the first acknowledgement): the same lease, ended `Done`. A result under any
+    /// other lease — an expired one whose trial another attempt finished — is not.
+    pub fn is_recorded(&self, r: &TrialResult) -> bool {
+        matches!(r.outcome, TrialOutcome::Done { .. })
+            && self.trials.get(&r.trial_id).is_some_and(|t| {
+                matches!(&t.status, Status::Done { lease_id, worker, .. }
+                    if *lease_id == r.lease_id && *worker == r.worker_id)
+            })
     }
 
     /// The trials of a worker that disappeared.
@@ -706,6 +720,30 @@ mod tests {
         );
         assert!(s.is_finished());
         assert_eq!(s.lease(&w, 3000), None);
+    }
+
+    #[test]
+    fn a_late_result_under_an_expired_lease_is_no_repeat_of_the_recorded_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut j, mut s) = Journal::create(&dir.path().join("j.jsonl"), &created(1, 3)).unwrap();
+        let w = id("w1");
+        // Attempt 1 expires (w1 was cut off); attempt 2, by the same worker, finishes.
+        let first = s.lease(&w, 0).unwrap();
+        j.commit(&mut s, &first).unwrap();
+        for ev in s.expire(1000) {
+            j.commit(&mut s, &ev).unwrap();
+        }
+        let second = s.lease(&w, 2000).unwrap();
+        j.commit(&mut s, &second).unwrap();
+        let ok = done(&second, 0.5);
+        let ev = s.report(&ok).unwrap();
+        j.commit(&mut s, &ev).unwrap();
+        // The recorded result sent again is a repeat (its ack was lost) …
+        assert!(s.is_recorded(&ok));
+        // … the first attempt's late result is not, and is refused.
+        let late = done(&first, 0.9);
+        assert!(!s.is_recorded(&late));
+        assert!(s.report(&late).unwrap_err().contains("does not hold it"));
     }
 
     #[test]
