@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up everything the project needs; safe to run again (it only redoes what changed):
 #   1. .venv with the pinned Python packages of crates/sim-bridge/python/requirements.txt
-#   2. a release build of the `mcp` binary
+#   2. a release build of the `mcp` binary (none when MCP_BIN names another binary)
 set -euo pipefail
 source "$(dirname "$0")/env.sh"
 cd "$MCP_ROOT"
@@ -39,6 +39,13 @@ fi
 site=$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 echo "$MCP_ROOT/crates/sim-bridge/python" > "$site/mcp_sim.pth"
 
+if [ "$MCP_BIN" != "$CARGO_TARGET_DIR/release/mcp" ]; then
+    # A frozen copy (a long sweep's): run it as it is, and do not build the working tree,
+    # which may be half-edited while the sweep runs.
+    [ -x "$MCP_BIN" ] || { echo "error: MCP_BIN=$MCP_BIN is not an executable" >&2; exit 1; }
+    echo "==> setup done: using MCP_BIN=$MCP_BIN as it is (no build)"
+    exit 0
+fi
 echo "==> building mcp (release) into $CARGO_TARGET_DIR"
 cargo build --release --locked -p mcp-cli
 echo "==> setup done: $MCP_BIN"
