@@ -2,7 +2,8 @@
 //! machines"), on network namespaces joined by veth pairs on a private bridge: host `r`
 //! runs the router, the coordinator and the recorder; hosts `w1` and `w2` a worker and an
 //! evaluator each. Every connection is `tls/` with user/password authentication, from
-//! `deploy/make-tls.sh`. The namespaces have no route out, so no traffic leaves them.
+//! `deploy/make-tls.sh`, each node with its own role's user, which the router's access
+//! control limits to that role's keys (so the grants are enough for a real sweep). The namespaces have no route out, so no traffic leaves them.
 //!
 //! Faults: w1's link is cut mid-trial until the coordinator takes its trial back (zenoh's
 //! 10 s session lease: the worker's liveliness token vanishes) and then restored — the
@@ -150,16 +151,18 @@ fn journal_events(path: &Path) -> Vec<Event> {
         .collect()
 }
 
-/// The certificates and both zenoh configs, made by the script users run.
-fn make_tls(dir: &Path) -> (PathBuf, PathBuf) {
+/// The certificates, the router's config (with the roles' access control) and one client
+/// config per role, made by the script users run; returns their directory.
+fn make_tls(dir: &Path) -> PathBuf {
     let tls = dir.join("tls");
     let o = Command::new(repo_root().join("deploy/make-tls.sh"))
         .arg(&tls)
         .arg(ROUTER_IP)
+        .env("MCP_BIN", mcp_bin())
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    (tls.join("router.json5"), tls.join("client.json5"))
+    tls
 }
 
 #[test]
@@ -167,7 +170,16 @@ fn sweep_across_hosts_over_tls_survives_a_cut_link_and_refuses_strangers() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     let (data, _) = small_dataset(dir);
-    let (router_cfg, client_cfg) = make_tls(dir);
+    let tls = make_tls(dir);
+    let router_cfg = tls.join("router.json5");
+    let cfg = |role: &str| tls.join(format!("client-{role}.json5"));
+    let (coordinator_cfg, recorder_cfg, worker_cfg, evaluator_cfg, watcher_cfg) = (
+        cfg("coordinator"),
+        cfg("recorder"),
+        cfg("worker"),
+        cfg("evaluator"),
+        cfg("watcher"),
+    );
     // Declared before the nodes, so they are killed before the namespaces go.
     let lab = Lab::new(&[("r", ROUTER_IP), ("w1", "10.77.0.2"), ("w2", "10.77.0.3")]);
     for h in ["r", "w1", "w2"] {
@@ -188,8 +200,9 @@ fn sweep_across_hosts_over_tls_survives_a_cut_link_and_refuses_strangers() {
         read(&dir.join("router.log")).contains("router listening")
     });
 
-    // Strangers are refused; the right credentials get in.
-    let text = read(&client_cfg);
+    // Strangers are refused; the right credentials get in. Every node below uses its own
+    // role's credentials, which the router's access control limits to that role's keys.
+    let text = read(&watcher_cfg);
     let password = text
         .split("password: \"")
         .nth(1)
@@ -201,15 +214,15 @@ fn sweep_across_hosts_over_tls_survives_a_cut_link_and_refuses_strangers() {
     let no_ca = dir.join("no-ca.json5");
     std::fs::write(
         &no_ca,
-        format!("{{ transport: {{ auth: {{ usrpwd: {{ user: \"mcp\", password: \"{password}\" }} }} }} }}"),
+        format!("{{ transport: {{ auth: {{ usrpwd: {{ user: \"watcher\", password: \"{password}\" }} }} }} }}"),
     )
     .unwrap();
     let plain = format!("tcp/{ROUTER_IP}:7447");
     let attempts = [
         ("wrong password", &wrong_password, endpoint.as_str()),
         ("missing CA", &no_ca, endpoint.as_str()),
-        ("plain tcp", &client_cfg, plain.as_str()),
-        ("right credentials", &client_cfg, endpoint.as_str()),
+        ("plain tcp", &watcher_cfg, plain.as_str()),
+        ("right credentials", &watcher_cfg, endpoint.as_str()),
     ];
     let children: Vec<_> = attempts
         .iter()
@@ -250,7 +263,7 @@ fn sweep_across_hosts_over_tls_survives_a_cut_link_and_refuses_strangers() {
     let coord_log = dir.join("coordinator.log");
     let mut coord = lab.spawn(
         "r",
-        &client_cfg,
+        &coordinator_cfg,
         &[
             "sweep",
             "start",
@@ -272,7 +285,7 @@ fn sweep_across_hosts_over_tls_survives_a_cut_link_and_refuses_strangers() {
     );
     let _recorder = lab.spawn(
         "r",
-        &client_cfg,
+        &recorder_cfg,
         &[
             "recorder",
             "--router",
@@ -286,7 +299,7 @@ fn sweep_across_hosts_over_tls_survives_a_cut_link_and_refuses_strangers() {
     for w in ["w1", "w2"] {
         nodes.push(lab.spawn(
             w,
-            &client_cfg,
+            &evaluator_cfg,
             &[
                 "evaluator",
                 "--router",
@@ -302,7 +315,7 @@ fn sweep_across_hosts_over_tls_survives_a_cut_link_and_refuses_strangers() {
         ));
         nodes.push(lab.spawn(
             w,
-            &client_cfg,
+            &worker_cfg,
             &[
                 "worker",
                 "--router",
@@ -412,7 +425,7 @@ fn sweep_across_hosts_over_tls_survives_a_cut_link_and_refuses_strangers() {
     let resumed_log = dir.join("coordinator-2.log");
     let _coord2 = lab.spawn(
         "r",
-        &client_cfg,
+        &coordinator_cfg,
         &["sweep", "resume", "--dir", &sd, "--router", &endpoint],
         &resumed_log,
     );
@@ -424,7 +437,7 @@ fn sweep_across_hosts_over_tls_survives_a_cut_link_and_refuses_strangers() {
             .args(["netns", "exec", &lab.ns("w1")])
             .arg(env!("CARGO_BIN_EXE_send-trial-result"))
             .args([&endpoint, "hosts", trial.as_str(), lease.as_str(), "w1"])
-            .env("MCP_ZENOH_CONFIG", &client_cfg)
+            .env("MCP_ZENOH_CONFIG", &worker_cfg)
             .output()
             .unwrap();
         let said = String::from_utf8_lossy(&out.stdout);

@@ -60,19 +60,38 @@ fn set(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<()> {
 pub const CONFIG_ENV: &str = "MCP_ZENOH_CONFIG";
 
 fn base_config() -> Result<zenoh::Config> {
-    match std::env::var_os(CONFIG_ENV) {
+    config_file(std::env::var_os(CONFIG_ENV).as_deref().map(Path::new))
+}
+
+/// The zenoh config in `file` (none: zenoh's defaults).
+fn config_file(file: Option<&Path>) -> Result<zenoh::Config> {
+    match file {
         None => Ok(zenoh::Config::default()),
-        Some(path) => zenoh::Config::from_file(&path).map_err(|e| BusError::Config {
-            key: format!("{CONFIG_ENV}={}", path.to_string_lossy()),
+        Some(path) => zenoh::Config::from_file(path).map_err(|e| BusError::Config {
+            key: format!("{CONFIG_ENV}={}", path.display()),
             problem: e.to_string(),
         }),
     }
 }
 
 /// Client config: connect to `endpoint` only, no scouting, retry the first connection for
-/// `connect_timeout_ms` before giving up.
+/// `connect_timeout_ms` before giving up; on top of the file named by `MCP_ZENOH_CONFIG`.
 pub fn client_config(endpoint: &str) -> Result<zenoh::Config> {
-    let mut c = base_config()?;
+    client_config_on(base_config()?, endpoint)
+}
+
+/// A client session to the router at `endpoint` on top of the zenoh config in `file`
+/// (TLS, credentials) instead of `MCP_ZENOH_CONFIG`'s.
+pub fn open_client_with(file: &Path, endpoint: &str) -> Result<zenoh::Session> {
+    zenoh::open(client_config_on(config_file(Some(file))?, endpoint)?)
+        .wait()
+        .map_err(|e| BusError::Connect {
+            endpoint: endpoint.into(),
+            problem: e.to_string(),
+        })
+}
+
+fn client_config_on(mut c: zenoh::Config, endpoint: &str) -> Result<zenoh::Config> {
     set(&mut c, "mode", "\"client\"")?;
     set(
         &mut c,
@@ -658,4 +677,61 @@ pub fn watch_alive(
         })
         .wait()
         .map_err(|e| BusError::op("liveliness subscribe", key, e))
+}
+
+/// zenoh's `access_control` section for a router whose clients authenticate as one user per
+/// role (`users`: role → user name): each role may send only what
+/// [`keys::grants`](mcp_proto::keys::grants) gives it (checked as messages enter the router);
+/// everything else is denied. What leaves the router is not filtered again: a client gets
+/// only what it was allowed to subscribe to or ask for.
+pub fn access_control(users: &[(keys::NodeRole, String)]) -> serde_json::Value {
+    use serde_json::json;
+    let mut rules = Vec::new();
+    let mut subjects = Vec::new();
+    let mut policies = Vec::new();
+    for (role, user) in users {
+        let g = keys::grants(*role);
+        let name = role.as_str();
+        let mut ids = Vec::new();
+        for (kind, messages, key_exprs) in [
+            ("publish", vec!["put", "delete"], g.publish),
+            ("subscribe", vec!["declare_subscriber"], g.subscribe),
+            ("query", vec!["query"], g.query),
+            ("answer", vec!["declare_queryable", "reply"], g.answer),
+            ("token", vec!["liveliness_token"], g.token),
+            (
+                "watch",
+                vec!["declare_liveliness_subscriber", "liveliness_query"],
+                g.watch,
+            ),
+        ] {
+            if key_exprs.is_empty() {
+                continue;
+            }
+            let id = format!("{name}-{kind}");
+            rules.push(json!({
+                "id": id, "permission": "allow", "flows": ["ingress"],
+                "messages": messages, "key_exprs": key_exprs,
+            }));
+            ids.push(id);
+        }
+        let out = format!("{name}-receive");
+        rules.push(json!({
+            "id": out, "permission": "allow", "flows": ["egress"],
+            "messages": ["put", "delete", "declare_subscriber", "query", "declare_queryable",
+                         "reply", "liveliness_token", "declare_liveliness_subscriber",
+                         "liveliness_query"],
+            "key_exprs": [format!("{}/**", keys::root())],
+        }));
+        ids.push(out);
+        subjects.push(json!({ "id": name, "usernames": [user] }));
+        policies.push(json!({ "id": name, "rules": ids, "subjects": [name] }));
+    }
+    json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    })
 }

@@ -110,6 +110,43 @@ enum Command {
     Summarize(summarize::SummarizeArgs),
     /// Does a dataset separate methods? BC, Oracle-IQL and MR at one budget, both ways.
     Yardstick(yardstick::YardstickArgs),
+    /// Print the router's access control (zenoh JSON) that limits each role to its own keys.
+    BusAcl(BusAclArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct BusAclArgs {
+    /// The user name of a role (learner, evaluator, worker, coordinator, recorder, watcher)
+    /// as `ROLE=USER`; a role not named authenticates as its own name.
+    #[arg(long = "user", value_name = "ROLE=USER")]
+    users: Vec<String>,
+}
+
+fn bus_acl(a: BusAclArgs) -> Result<()> {
+    use mcp_proto::keys::NodeRole;
+    let mut users: Vec<(NodeRole, String)> = NodeRole::ALL
+        .iter()
+        .map(|r| (*r, r.as_str().to_owned()))
+        .collect();
+    for u in &a.users {
+        let (role, user) = u
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("--user {u}: expected ROLE=USER"))?;
+        let slot = users
+            .iter_mut()
+            .find(|(r, _)| r.as_str() == role)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--user {u}: unknown role `{role}` (learner, evaluator, worker, coordinator, recorder, watcher)"
+                )
+            })?;
+        slot.1 = user.to_owned();
+    }
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&mcp_bus::access_control(&users))?
+    );
+    Ok(())
 }
 
 #[derive(clap::Args, Debug)]
@@ -168,6 +205,7 @@ fn main() -> Result<()> {
         Command::BenchLearner(a) => learner_bench::bench_learner(a),
         Command::Summarize(a) => summarize::summarize(a),
         Command::Yardstick(a) => yardstick::yardstick(a),
+        Command::BusAcl(a) => bus_acl(a),
     }
 }
 

@@ -195,6 +195,115 @@ pub fn all_alive(role: NodeRole) -> String {
     format!("{}/alive/{}/*", root(), role.as_str())
 }
 
+/// What one role may send on the bus, as key expressions per kind of message. With
+/// user/password authentication the router enforces it: `mcp bus-acl` turns every role's
+/// grants into zenoh's `access_control` (deploy/make-tls.sh writes it into the router's
+/// config, with one user per role). Whatever is not granted is denied.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Grants {
+    /// `put` and `delete`.
+    pub publish: Vec<String>,
+    /// `declare_subscriber`.
+    pub subscribe: Vec<String>,
+    /// `query` (a `get`).
+    pub query: Vec<String>,
+    /// `declare_queryable` and `reply`.
+    pub answer: Vec<String>,
+    /// `liveliness_token`.
+    pub token: Vec<String>,
+    /// `declare_liveliness_subscriber` and `liveliness_query`.
+    pub watch: Vec<String>,
+}
+
+/// A key expression under the root, with `*` for every id.
+fn any(path: &str) -> String {
+    format!("{}/{path}", root())
+}
+
+/// The grants of `role` (see the key table above for who publishes what):
+/// - a learner publishes its snapshots and metrics and answers for them (its store);
+/// - an evaluator reads snapshots, claims and results, and publishes and answers claims,
+///   results and heartbeats;
+/// - a worker runs learners (they inherit its credentials), so it has the learner's grants,
+///   plus lease requests and trial results to the coordinator and reading its runs;
+/// - the coordinator answers lease requests and trial results, publishes progress and
+///   follows the workers' liveliness;
+/// - the recorder reads metrics and results and answers for the results it keeps;
+/// - an observer (`mcp watch`) only reads.
+pub fn grants(role: NodeRole) -> Grants {
+    let (snap, metrics, eval, claim) = (
+        any("run/*/snapshot/*"),
+        any("run/*/metrics"),
+        any("run/*/eval/*"),
+        any("run/*/eval-claim/*"),
+    );
+    let (lease, trial, progress, beat) = (
+        any("sweep/*/lease-request"),
+        any("sweep/*/trial/*/result"),
+        any("sweep/*/progress"),
+        any("node/*/heartbeat"),
+    );
+    let v = |ks: &[&String]| ks.iter().map(|k| (*k).clone()).collect::<Vec<_>>();
+    let token = vec![all_alive(role)];
+    match role {
+        NodeRole::Learner => Grants {
+            publish: v(&[&snap, &metrics]),
+            answer: v(&[&snap, &metrics]),
+            token,
+            ..Grants::default()
+        },
+        NodeRole::Evaluator => Grants {
+            publish: v(&[&eval, &claim, &beat]),
+            subscribe: v(&[&snap, &claim, &eval]),
+            query: v(&[&snap, &claim, &eval]),
+            answer: v(&[&claim, &eval]),
+            token,
+            watch: vec![all_alive(NodeRole::Evaluator)],
+        },
+        NodeRole::Worker => {
+            let learner = grants(NodeRole::Learner);
+            Grants {
+                subscribe: v(&[&metrics, &eval]),
+                query: v(&[&lease, &trial, &metrics, &eval]),
+                token: [learner.token, token].concat(),
+                ..learner
+            }
+        }
+        NodeRole::Coordinator => Grants {
+            publish: v(&[&progress]),
+            answer: v(&[&lease, &trial]),
+            token,
+            watch: vec![all_alive(NodeRole::Worker)],
+            ..Grants::default()
+        },
+        NodeRole::Recorder => Grants {
+            subscribe: v(&[&metrics, &eval]),
+            query: v(&[&metrics, &eval]),
+            answer: v(&[&eval]),
+            token,
+            ..Grants::default()
+        },
+        NodeRole::Watcher => Grants {
+            subscribe: v(&[&metrics, &eval, &beat, &progress]),
+            query: v(&[&metrics, &eval]),
+            token,
+            ..Grants::default()
+        },
+    }
+}
+
+impl NodeRole {
+    /// Every role, in a fixed order.
+    pub const ALL: [NodeRole; 6] = [
+        NodeRole::Learner,
+        NodeRole::Evaluator,
+        NodeRole::Worker,
+        NodeRole::Coordinator,
+        NodeRole::Recorder,
+        NodeRole::Watcher,
+    ];
+}
+
 /// Parse `.../run/{run}/{what}/{step}` back into its run and step, for any `what`.
 /// Returns `None` for keys that are not of that shape.
 pub fn parse_run_step(key: &str, what: &str) -> Option<(Id, u64)> {
@@ -246,6 +355,31 @@ mod tests {
             snapshot(&run, None),
             "mcp/v2/run/mcp-drawer-open-s0/snapshot/*"
         );
+    }
+
+    #[test]
+    fn only_learners_publish_snapshots_and_only_evaluators_results() {
+        let run = Id::new("r").unwrap();
+        let (snap, result) = (snapshot(&run, Some(5)), eval_result(&run, Some(5)));
+        // The grants are key expressions with `*` segments; these keys match them.
+        let matches = |pattern: &str, key: &str| {
+            let (p, k): (Vec<_>, Vec<_>) = (pattern.split('/').collect(), key.split('/').collect());
+            p.len() == k.len() && p.iter().zip(&k).all(|(a, b)| *a == "*" || a == b)
+        };
+        let may_publish =
+            |role: NodeRole, key: &str| grants(role).publish.iter().any(|g| matches(g, key));
+        for role in NodeRole::ALL {
+            let learner_like = matches!(role, NodeRole::Learner | NodeRole::Worker);
+            assert_eq!(may_publish(role, &snap), learner_like, "{role:?} snapshot");
+            assert_eq!(
+                may_publish(role, &result),
+                role == NodeRole::Evaluator,
+                "{role:?} result"
+            );
+        }
+        let observer = grants(NodeRole::Watcher);
+        assert!(observer.publish.is_empty() && observer.answer.is_empty());
+        assert!(observer.watch.is_empty());
     }
 
     #[test]
