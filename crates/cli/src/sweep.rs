@@ -88,6 +88,16 @@ enum SweepCommand {
         #[arg(long, requires = "comparison_out")]
         merge: bool,
     },
+    /// Join the journals of a sweep's parts (each run with `sweep start --only`, here or on
+    /// other machines) into one sweep directory, to report the whole table and its curves.
+    Combine {
+        /// The new sweep directory (its journal must not exist yet).
+        #[arg(long)]
+        out: PathBuf,
+        /// The parts' sweep directories (each holds journal.jsonl and spec.toml).
+        #[arg(required = true)]
+        parts: Vec<PathBuf>,
+    },
     /// Validate a sweep file and print the trials it expands to (nothing runs).
     Plan {
         /// The sweep file (TOML; see crates/sweep/src/spec.rs).
@@ -161,6 +171,7 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
             command,
             merge,
         ),
+        SweepCommand::Combine { out, parts } => combine(&out, &parts),
         SweepCommand::Plan { spec, only, json } => {
             let mut s = SweepSpec::load(&spec)?;
             s.retain_filters(&only)?;
@@ -191,6 +202,51 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn combine(out: &Path, parts: &[PathBuf]) -> Result<()> {
+    let journal = out.join("journal.jsonl");
+    if journal.exists() {
+        anyhow::bail!("{} exists: combine into a new directory", journal.display());
+    }
+    let mut events = Vec::new();
+    let mut spec: Option<(PathBuf, String)> = None;
+    for p in parts {
+        events.push(Journal::events(&p.join("journal.jsonl"))?);
+        let path = p.join("spec.toml");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        match &spec {
+            None => spec = Some((path, text)),
+            Some((first, t)) if *t != text => anyhow::bail!(
+                "{} and {} differ: parts of one sweep share its spec",
+                first.display(),
+                path.display()
+            ),
+            Some(_) => {}
+        }
+    }
+    let all = mcp_sweep::state::combine(&events).map_err(|e| anyhow::anyhow!("combining: {e}"))?;
+    let (created, rest) = all.split_first().context("no events")?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let (mut j, mut state) = Journal::create(&journal, created)?;
+    for ev in rest {
+        j.commit(&mut state, ev)?;
+    }
+    if let Some((_, text)) = spec {
+        std::fs::write(out.join("spec.toml"), text).context("writing spec.toml")?;
+    }
+    let p = state.progress();
+    println!(
+        "combined {} parts into {}: {} trials ({} done, {} failed, {} pending)",
+        parts.len(),
+        journal.display(),
+        p.total,
+        p.done,
+        p.failed,
+        p.pending + p.leased
+    );
+    Ok(())
 }
 
 #[derive(Args, Debug)]

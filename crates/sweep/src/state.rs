@@ -446,6 +446,57 @@ impl SweepState {
     }
 }
 
+/// The journal of a whole sweep from the journals of its parts (each a `sweep start --only`
+/// run, on this machine or another): one `created` listing every part's trials, then each
+/// part's events in turn. The parts must be of one sweep and share no trial; the result
+/// replays.
+pub fn combine(parts: &[Vec<Event>]) -> std::result::Result<Vec<Event>, String> {
+    let mut head: Option<(Id, u32, u64)> = None;
+    let mut trials: Vec<TrialSpec> = Vec::new();
+    let mut rest = Vec::new();
+    for (i, part) in parts.iter().enumerate() {
+        let Some(Event::Created {
+            sweep,
+            trials: t,
+            max_attempts,
+            lease_ms,
+        }) = part.first()
+        else {
+            return Err(format!("part {}: its first event is not `created`", i + 1));
+        };
+        match &head {
+            None => head = Some((sweep.clone(), *max_attempts, *lease_ms)),
+            Some((s, ..)) if s != sweep => {
+                return Err(format!(
+                    "part {} is of sweep {sweep}, the first of sweep {s}",
+                    i + 1
+                ));
+            }
+            Some(_) => {}
+        }
+        for x in t {
+            if trials.iter().any(|y| y.trial_id == x.trial_id) {
+                return Err(format!("trial {} is in two parts", x.trial_id));
+            }
+            trials.push(x.clone());
+        }
+        rest.extend(part[1..].iter().cloned());
+    }
+    let (sweep, max_attempts, lease_ms) = head.ok_or("no parts to combine")?;
+    let mut out = vec![Event::Created {
+        sweep,
+        trials,
+        max_attempts,
+        lease_ms,
+    }];
+    out.extend(rest);
+    let mut state = SweepState::from_created(&out[0]).ok_or("no `created` event")?;
+    for ev in &out[1..] {
+        state.apply(ev)?;
+    }
+    Ok(out)
+}
+
 /// The append-only journal: one JSON event per line, each synced to disk before
 /// [`Journal::append`] returns.
 #[derive(Debug)]
@@ -505,6 +556,23 @@ impl Journal {
             },
             state,
         ))
+    }
+
+    /// Every event of a journal's whole lines, checked by replaying them.
+    pub fn events(path: &Path) -> Result<Vec<Event>> {
+        Self::replay(path)?;
+        let text = std::fs::read_to_string(path).map_err(|e| jerr(path, e.to_string()))?;
+        text.lines()
+            .filter(|l| !l.trim().is_empty())
+            .map(|l| serde_json::from_str(l).map_err(|e| jerr(path, e.to_string())))
+            .collect::<Result<Vec<Event>>>()
+            .map(|mut v| {
+                // A torn last line (no newline) was left out by the replay: leave it out here.
+                if !text.ends_with('\n') {
+                    v.pop();
+                }
+                v
+            })
     }
 
     /// The state a journal holds, read without touching the file (a running coordinator
@@ -744,6 +812,50 @@ mod tests {
         let late = done(&first, 0.9);
         assert!(!s.is_recorded(&late));
         assert!(s.report(&late).unwrap_err().contains("does not hold it"));
+    }
+
+    #[test]
+    fn parts_combine_into_the_whole_sweep_and_clashes_are_refused() {
+        // Two parts of one sweep: trial c000 in the first, c001 in the second, each done.
+        let whole = created(2, 2);
+        let Event::Created { trials, .. } = &whole else {
+            panic!()
+        };
+        let part = |i: usize| {
+            let created = Event::Created {
+                sweep: id("sw"),
+                trials: vec![trials[i].clone()],
+                max_attempts: 2,
+                lease_ms: 1000,
+            };
+            let mut s = SweepState::from_created(&created).unwrap();
+            let l = s.lease(&id("w"), 0).unwrap();
+            s.apply(&l).unwrap();
+            let d = s.report(&done(&l, 0.25 * (i + 1) as f64)).unwrap();
+            vec![created, l, d]
+        };
+        let (a, b) = (part(0), part(1));
+        let all = combine(&[a.clone(), b.clone()]).unwrap();
+        let mut s = SweepState::from_created(&all[0]).unwrap();
+        for ev in &all[1..] {
+            s.apply(ev).unwrap();
+        }
+        assert!(s.is_finished());
+        assert_eq!(s.progress().done, 2);
+        assert!(
+            combine(&[a.clone(), a.clone()])
+                .unwrap_err()
+                .contains("two parts")
+        );
+        let mut other = b;
+        if let Event::Created { sweep, .. } = &mut other[0] {
+            *sweep = id("elsewhere");
+        }
+        assert!(
+            combine(&[a, other])
+                .unwrap_err()
+                .contains("of sweep elsewhere")
+        );
     }
 
     #[test]
