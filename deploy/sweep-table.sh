@@ -20,6 +20,8 @@
 # and seeds it has in the whole:
 #   deploy/sweep-table.sh table2 --only task=lever-pull
 # replaces those rows' entries in the results file and keeps the others (`sweep report --merge`).
+# A part of a line or sensitivity layout (fig1a, fig2b, table3, table11) is reported in its
+# sweep directory only; `mcp sweep combine` joins the parts' directories for the whole report.
 set -euo pipefail
 source "$(dirname "$0")/env.sh"
 cd "$MCP_ROOT"
@@ -71,7 +73,19 @@ RESUME=()
 "$MCP_ROOT/deploy/launch.sh" "$SPEC" --workers 1 --concurrent 2 --evaluators 1 --eval-episodes 25 \
     "${RESUME[@]}" "$@"
 MERGE=()
-case " $* " in *" --only "*) MERGE=(--merge) ;; esac
+case " $* " in
+    *" --only "*)
+        if [ "${OUT[0]}" != --comparison-out ]; then
+            # Only a comparison merges part by part; a part of another layout stays in its
+            # sweep directory until the parts are combined (README, "Sweeps in parts").
+            "$MCP_BIN" sweep report --dir "sweeps/$ID"
+            echo "==> a part of $TABLE: its results are in sweeps/$ID; move that directory aside"
+            echo "    before the next part, then: $MCP_BIN sweep combine --out sweeps/$ID-whole PART_DIR…"
+            echo "    and $MCP_BIN sweep report --dir sweeps/$ID-whole ${OUT[*]}"
+            exit 0
+        fi
+        MERGE=(--merge) ;;
+esac
 "$MCP_BIN" sweep report --dir "sweeps/$ID" "${OUT[@]}" "${MERGE[@]}" \
     --command "deploy/sweep-table.sh $TABLE${*:+ $*}"
 # The per-row mean curves go next to the results: docs/figures/table2-drawer-open-500.png,
