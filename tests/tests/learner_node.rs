@@ -174,3 +174,70 @@ fn a_run_killed_mid_training_resumes_to_the_weights_of_an_uninterrupted_run() {
         "resumed run ended with other weights"
     );
 }
+
+/// Inputs are checked before any training: a mistyped task is refused with the valid names,
+/// and a preference file sampled from another dataset is refused even though its indices
+/// are all in range.
+#[test]
+fn a_mistyped_task_or_another_datasets_preferences_are_refused_before_training() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (data, prefs) = small_dataset(dir);
+    // A second dataset of the same size (same episodes, another seed).
+    let other = dir.join("other.npz").display().to_string();
+    let other_prefs = dir.join("other-prefs.npz").display().to_string();
+    mcp_integration::run_ok(&[
+        "gen-data",
+        "--task",
+        "drawer-open",
+        "--episodes",
+        "6",
+        "--seed",
+        "4",
+        "--workers",
+        "2",
+        "--out",
+        &other,
+    ]);
+    mcp_integration::run_ok(&[
+        "gen-prefs",
+        "--data",
+        &other,
+        "-n",
+        "120",
+        "--seed",
+        "3",
+        "--out",
+        &other_prefs,
+    ]);
+    let train = |prefs: &str, task: &str| {
+        let run_dir = dir.join(format!("run-{task}")).display().to_string();
+        let mut args = fast_train_args(&data, prefs, &run_dir, 20);
+        let t = args.iter().position(|a| a == "--task").unwrap();
+        args[t + 1] = task.into();
+        let t0 = std::time::Instant::now();
+        let o = mcp_integration::mcp().args(&args).output().unwrap();
+        (o, t0.elapsed())
+    };
+    let (o, took) = train(&prefs, "lever-pul");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("unknown task `lever-pul`") && err.contains("lever-pull"),
+        "{err}"
+    );
+    assert!(
+        took < Duration::from_secs(10),
+        "refused only after {took:?}"
+    );
+    let (o, _) = train(&other_prefs, "drawer-open");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("dataset_fingerprint") && err.contains("another dataset"),
+        "{err}"
+    );
+    // The right pairing trains.
+    let (o, _) = train(&prefs, "drawer-open");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

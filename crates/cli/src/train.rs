@@ -153,7 +153,16 @@ impl Progress for Bar<'_> {
     }
 }
 
+/// The run's task (`--task`, or the dataset summary's), checked to be one the bridge opens:
+/// a typo is refused now, not at the first evaluation after minutes of training on
+/// another task's defaults.
 fn task_of(a: &TrainArgs) -> Result<String> {
+    let task = named_task(a)?;
+    mcp_sim_bridge::tasks::check_task(&task).context("--task")?;
+    Ok(task)
+}
+
+fn named_task(a: &TrainArgs) -> Result<String> {
     if let Some(t) = &a.task {
         return Ok(t.clone());
     }
@@ -267,6 +276,13 @@ pub fn train(a: TrainArgs) -> Result<()> {
 
     let dataset = Dataset::load(&a.data)?;
     let prefs = Preferences::load(&a.prefs, &dataset)?;
+    if prefs.dataset_fingerprint.is_none() {
+        tracing::warn!(
+            prefs = %a.prefs.display(),
+            data = %a.data.display(),
+            "the preference file records no dataset fingerprint (made elsewhere?): cannot check that its pairs come from this dataset"
+        );
+    }
     let data = TrainData::new(&dataset, &prefs)?;
     let device = training_device();
     tracing::info!(backend = backend_name(), %task, run = %run_id, algorithm = cfg.algorithm.name(), steps = cfg.algorithm.steps(&cfg), "learner starting");
@@ -468,6 +484,7 @@ pub fn bc(a: BcArgs) -> Result<()> {
         idx1: vec![0],
         segment_len: 1,
         labels: vec![0.5],
+        dataset_fingerprint: None,
     };
     let data = TrainData::new(&dataset, &prefs)?;
     let cfg = LearnerConfig::for_task(&task)

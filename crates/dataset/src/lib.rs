@@ -137,6 +137,32 @@ pub struct Dataset {
     pub episode_of: Vec<u32>,
 }
 
+impl Dataset {
+    /// A 64-bit FNV-1a hash of the transitions (every observation, action, reward and
+    /// terminal flag, and the shapes): two files with the same transitions have the same
+    /// fingerprint, wherever they live. Preference files record the fingerprint of the
+    /// dataset they were sampled from.
+    pub fn fingerprint(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |w: u64| h = (h ^ w).wrapping_mul(0x0100_0000_01b3);
+        eat(self.observations.nrows() as u64);
+        eat(self.observations.ncols() as u64);
+        eat(self.actions.ncols() as u64);
+        for x in self
+            .observations
+            .iter()
+            .chain(self.actions.iter())
+            .chain(self.rewards.iter())
+        {
+            eat(u64::from(x.to_bits()));
+        }
+        for &t in &self.terminals {
+            eat(u64::from(t));
+        }
+        h
+    }
+}
+
 /// Summary numbers of a dataset.
 #[derive(Debug, Clone, Serialize)]
 pub struct DatasetStats {

@@ -23,6 +23,9 @@ pub struct Preferences {
     pub segment_len: usize,
     /// `y` of each pair, in {0, 0.5, 1}.
     pub labels: Vec<f32>,
+    /// [`Dataset::fingerprint`] of the dataset the pairs were sampled from (the file's
+    /// `dataset_fingerprint`); `None` in files made elsewhere, which cannot be checked.
+    pub dataset_fingerprint: Option<u64>,
 }
 
 /// The scripted teacher (paper G.2 / LiRE): both segments from random episodes and starts;
@@ -129,10 +132,14 @@ impl Preferences {
             idx1,
             segment_len: s.segment_len,
             labels,
+            dataset_fingerprint: Some(data.fingerprint()),
         })
     }
 
-    /// Loads a preference file and validates it against `data`.
+    /// Loads a preference file and validates it against `data`: every segment inside one of
+    /// its episodes, and, when the file records the fingerprint of the dataset it was
+    /// sampled from, that dataset being `data` (indices of another dataset of the same size
+    /// would all be in range).
     pub fn load(path: impl AsRef<Path>, data: &Dataset) -> Result<Self, DataError> {
         let mut ar = npz::Archive::open(path.as_ref())?;
         let p = ar.path().to_owned();
@@ -185,11 +192,33 @@ impl Preferences {
                 },
             ));
         }
+        let dataset_fingerprint = match ar.read_opt("dataset_fingerprint", &[])? {
+            None => None,
+            Some(f) => {
+                let fp = f.indices(&p)?[0];
+                let have = data.fingerprint();
+                if fp != have {
+                    return Err(field_err(
+                        &p,
+                        "dataset_fingerprint",
+                        Problem::Invalid(format!(
+                            "the pairs were sampled from another dataset (fingerprint {fp:016x}; \
+                             {} is {have:016x}): use the preference file made from this dataset \
+                             (`mcp gen-prefs --data {}`)",
+                            data.path.display(),
+                            data.path.display()
+                        )),
+                    ));
+                }
+                Some(fp)
+            }
+        };
         Ok(Self {
             idx0,
             idx1,
             segment_len,
             labels,
+            dataset_fingerprint,
         })
     }
 
@@ -214,6 +243,10 @@ impl Preferences {
             .map_err(|e| werr(&e))?;
         w.add_array("labels", &Array1::from(self.labels.clone()))
             .map_err(|e| werr(&e))?;
+        if let Some(fp) = self.dataset_fingerprint {
+            w.add_array("dataset_fingerprint", &arr0(fp))
+                .map_err(|e| werr(&e))?;
+        }
         w.finish().map_err(|e| werr(&e))?;
         Ok(())
     }

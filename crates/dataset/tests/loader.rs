@@ -529,3 +529,54 @@ fn the_scripted_teacher_labels_by_true_return_and_is_seeded() {
         .is_err()
     );
 }
+
+#[test]
+fn a_preference_file_refuses_a_dataset_it_was_not_sampled_from() {
+    let t = Tmp::new();
+    let d = dataset(&t);
+    // Another dataset of the same size and shape: every index of d's pairs is in range.
+    let mut f = fields();
+    if let Arr::F32(r) = get(&f, "rewards") {
+        f = with(f, "rewards", Some(Arr::F32(r.mapv(|x| x + 1.0))));
+    }
+    let other = Dataset::load(t.file("other.npz", &f)).unwrap();
+    assert_ne!(d.fingerprint(), other.fingerprint());
+    let copy = Dataset::load(t.file("copy.npz", &fields())).unwrap();
+    assert_eq!(
+        d.fingerprint(),
+        copy.fingerprint(),
+        "same transitions, same fingerprint"
+    );
+
+    let s = PrefSampling {
+        n: 50,
+        segment_len: 5,
+        ..PrefSampling::default()
+    };
+    let p = Preferences::sample(&d, &s).unwrap();
+    assert_eq!(p.dataset_fingerprint, Some(d.fingerprint()));
+    let path = t.0.path().join("prefs.npz");
+    p.save(&path).unwrap();
+    assert_eq!(Preferences::load(&path, &copy).unwrap(), p);
+    let err = Preferences::load(&path, &other).unwrap_err();
+    assert!(
+        matches!(problem(&err), ("dataset_fingerprint", Problem::Invalid(m)) if m.contains("another dataset")),
+        "{err}"
+    );
+    // A file made elsewhere, without the field, loads; it just cannot be checked.
+    let plain = t.file(
+        "plain.npz",
+        &prefs_fields(
+            p.idx0.iter().map(|&i| i as i64).collect(),
+            p.idx1.iter().map(|&i| i as i64).collect(),
+            p.labels.clone(),
+            Arr::I64x0(5),
+        ),
+    );
+    assert_eq!(
+        Preferences::load(&plain, &other)
+            .unwrap()
+            .dataset_fingerprint,
+        None
+    );
+}

@@ -11,9 +11,10 @@
 //! timeout; [`SimWorker::restart`] replaces it), malformed frames. Workers are killed and
 //! reaped on drop; they also exit when their stdin closes or their parent dies.
 
-mod config;
+pub mod config;
 pub mod frame;
 mod pool;
+pub mod tasks;
 mod worker;
 
 use std::path::PathBuf;

@@ -296,3 +296,32 @@ fn unsafe_free_kill(pid: u32, sig: &str) {
     assert!(ok);
     std::thread::sleep(Duration::from_millis(100));
 }
+
+#[test]
+fn the_task_list_is_the_python_sides_and_gymnasium_ids_are_opened() {
+    let c = cfg();
+    let out = std::process::Command::new(&c.python)
+        .args([
+            "-c",
+            "import json; from mcp_sim.envs import metaworld_tasks; print(json.dumps(metaworld_tasks()))",
+        ])
+        .env("PYTHONPATH", mcp_sim_bridge::config::package_dir())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let py: Vec<String> = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(py, mcp_sim_bridge::tasks::METAWORLD_TASKS.to_vec());
+    // A gymnasium id is opened by a worker; an unknown one is refused with the valid names.
+    mcp_sim_bridge::tasks::check_task("Pendulum-v1").unwrap();
+    let err = mcp_sim_bridge::tasks::check_task("Pendulumm-v1")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("Pendulumm-v1") && err.contains("lever-pull"),
+        "{err}"
+    );
+}

@@ -433,7 +433,9 @@ pub fn describe(params: &BTreeMap<String, ParamValue>, varying: &[String]) -> St
 
 fn check_trial_fields(p: &BTreeMap<String, ParamValue>) -> Result<(), String> {
     match p.get("task") {
-        Some(ParamValue::Str(s)) if !s.is_empty() => {}
+        Some(ParamValue::Str(s)) if !s.is_empty() => {
+            mcp_sim_bridge::tasks::check_task(s).map_err(|e| e.to_string())?;
+        }
         Some(_) => return Err("`task` must be a task name".into()),
         None => return Err("`task` is not set".into()),
     }

@@ -68,5 +68,6 @@ pub fn preferences(
         idx1,
         segment_len: len,
         labels,
+        dataset_fingerprint: None,
     }
 }
