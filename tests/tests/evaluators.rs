@@ -25,7 +25,7 @@ fn collect_results(session: &zenoh::Session, run: &Id) -> (Seen, zenoh::pubsub::
     let seen: Seen = Arc::default();
     let s2 = seen.clone();
     let sub = session
-        .declare_subscriber(keys::eval_result(run, None))
+        .declare_subscriber(keys::eval_result(Some(run), None))
         .callback(move |s| {
             // The same checks as the nodes: garbage and misfiled results are not results.
             if let Ok(r) =
@@ -77,7 +77,7 @@ fn publish_garbage(session: &zenoh::Session, run: &Id) {
     let other = Id::new("someone-else").unwrap();
     put(
         session,
-        &keys::snapshot(run, Some(20)),
+        &keys::snapshot(Some(run), Some(20)),
         b"definitely not bincode".to_vec(),
     );
     let mut wrong_schema = codec::encode(&EvalClaim {
@@ -89,8 +89,12 @@ fn publish_garbage(session: &zenoh::Session, run: &Id) {
     })
     .unwrap();
     wrong_schema[4] = 99; // schema version 99
-    put(session, &keys::eval_claim(run, Some(20)), wrong_schema);
-    put(session, &keys::snapshot(run, Some(40)), vec![0xff; 3]);
+    put(
+        session,
+        &keys::eval_claim(Some(run), Some(20)),
+        wrong_schema,
+    );
+    put(session, &keys::snapshot(Some(run), Some(40)), vec![0xff; 3]);
     // Decodes, but makes no sense: a success rate of 700 %.
     let nonsense = EvalResult {
         run_id: run.clone(),
@@ -120,7 +124,7 @@ fn publish_garbage(session: &zenoh::Session, run: &Id) {
     json["success_rate"] = 7.0.into();
     put(
         session,
-        &keys::eval_result(run, Some(40)),
+        &keys::eval_result(Some(run), Some(40)),
         serde_json::to_vec(&json).unwrap(),
     );
     // A valid result filed under the wrong key (run/step disagree with the payload).
@@ -131,15 +135,19 @@ fn publish_garbage(session: &zenoh::Session, run: &Id) {
     };
     put(
         session,
-        &keys::eval_result(run, Some(60)),
+        &keys::eval_result(Some(run), Some(60)),
         codec::encode_json(&misfiled).unwrap(),
     );
     put(
         session,
-        &keys::metrics(run),
+        &keys::metrics(Some(run)),
         b"{\"schema\": 1, \"kind\": \"training_metrics\"}".to_vec(),
     );
-    put(session, &keys::metrics(run), b"\x00\x01garbage".to_vec());
+    put(
+        session,
+        &keys::metrics(Some(run)),
+        b"\x00\x01garbage".to_vec(),
+    );
 }
 
 fn read_jsonl_steps(path: &Path) -> Vec<u64> {
@@ -164,7 +172,7 @@ fn two_evaluators_evaluate_each_snapshot_once_through_kill_and_garbage() {
     let started: Arc<Mutex<Vec<(Id, u64, Instant)>>> = Arc::default();
     let st2 = started.clone();
     let _claims_sub = session
-        .declare_subscriber(keys::eval_claim(&run, None))
+        .declare_subscriber(keys::eval_claim(Some(&run), None))
         .callback(move |s| {
             if let Ok(c) = codec::decode::<EvalClaim>(&s.payload().to_bytes())
                 && c.kind == ClaimKind::Started
@@ -451,15 +459,15 @@ fn python_example_prints_live_metrics() {
         let t = Instant::now();
         loop {
             // Keep publishing until the script has subscribed and seen enough.
-            put(&session, &keys::metrics(&run), b"not json".to_vec());
+            put(&session, &keys::metrics(Some(&run)), b"not json".to_vec());
             put(
                 &session,
-                &keys::metrics(&run),
+                &keys::metrics(Some(&run)),
                 codec::encode_json(&metrics).unwrap(),
             );
             put(
                 &session,
-                &keys::eval_result(&run, Some(20)),
+                &keys::eval_result(Some(&run), Some(20)),
                 codec::encode_json(&result).unwrap(),
             );
             if let Ok(o) = rx.recv_timeout(Duration::from_millis(300)) {

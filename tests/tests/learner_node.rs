@@ -37,7 +37,7 @@ fn learner_publishes_snapshots_and_metrics_and_serves_late_joiners() {
     let metrics: Arc<Mutex<Vec<TrainingMetrics>>> = Arc::default();
     let (s2, m2) = (snaps.clone(), metrics.clone());
     let _sub_s = session
-        .declare_subscriber(keys::snapshot(&run, None))
+        .declare_subscriber(keys::snapshot(Some(&run), None))
         .callback(move |sample| {
             s2.lock()
                 .unwrap()
@@ -46,7 +46,7 @@ fn learner_publishes_snapshots_and_metrics_and_serves_late_joiners() {
         .wait()
         .unwrap();
     let _sub_m = session
-        .declare_subscriber(keys::metrics(&run))
+        .declare_subscriber(keys::metrics(Some(&run)))
         .callback(move |sample| {
             m2.lock()
                 .unwrap()

@@ -69,24 +69,24 @@ fn each_role_may_send_only_on_its_own_keys() {
         open("watcher"),
         open("watcher"),
     );
-    let (ev_snaps, _s1) = listen(&evaluator, &keys::snapshot(&run, None));
-    let (ev_claims, _s2) = listen(&evaluator, &keys::eval_claim(&run, None));
-    let (rec_evals, _s3) = listen(&recorder, &keys::eval_result(&run, None));
-    let (watch_snaps, _s4) = listen(&watcher, &keys::snapshot(&run, None));
-    let (watch_evals, _s5) = listen(&watcher, &keys::eval_result(&run, None));
+    let (ev_snaps, _s1) = listen(&evaluator, &keys::snapshot(Some(&run), None));
+    let (ev_claims, _s2) = listen(&evaluator, &keys::eval_claim(Some(&run), None));
+    let (rec_evals, _s3) = listen(&recorder, &keys::eval_result(Some(&run), None));
+    let (watch_snaps, _s4) = listen(&watcher, &keys::snapshot(Some(&run), None));
+    let (watch_evals, _s5) = listen(&watcher, &keys::eval_result(Some(&run), None));
     std::thread::sleep(Duration::from_secs(1)); // declarations reach the router
 
     // Allowed: the learner's snapshot, the evaluator's result and claim.
-    put(&learner, &keys::snapshot(&run, Some(1)));
-    put(&evaluator2, &keys::eval_result(&run, Some(1)));
-    put(&evaluator2, &keys::eval_claim(&run, Some(1)));
+    put(&learner, &keys::snapshot(Some(&run), Some(1)));
+    put(&evaluator2, &keys::eval_result(Some(&run), Some(1)));
+    put(&evaluator2, &keys::eval_claim(Some(&run), Some(1)));
     // Forged: a snapshot from an evaluator, a result and a claim from a learner, a result
     // and a snapshot from an observer.
-    put(&evaluator2, &keys::snapshot(&run, Some(2)));
-    put(&learner, &keys::eval_result(&run, Some(2)));
-    put(&learner, &keys::eval_claim(&run, Some(2)));
-    put(&watcher2, &keys::eval_result(&run, Some(3)));
-    put(&watcher2, &keys::snapshot(&run, Some(3)));
+    put(&evaluator2, &keys::snapshot(Some(&run), Some(2)));
+    put(&learner, &keys::eval_result(Some(&run), Some(2)));
+    put(&learner, &keys::eval_claim(Some(&run), Some(2)));
+    put(&watcher2, &keys::eval_result(Some(&run), Some(3)));
+    put(&watcher2, &keys::snapshot(Some(&run), Some(3)));
     wait_until(Duration::from_secs(10), || {
         ev_snaps.lock().unwrap().len() == 1
             && rec_evals.lock().unwrap().len() == 1
@@ -97,11 +97,11 @@ fn each_role_may_send_only_on_its_own_keys() {
         let s = seen.lock().unwrap();
         assert_eq!(*s, BTreeSet::from([key]), "{s:?}");
     };
-    only(&ev_snaps, keys::snapshot(&run, Some(1)));
-    only(&rec_evals, keys::eval_result(&run, Some(1)));
-    only(&ev_claims, keys::eval_claim(&run, Some(1)));
+    only(&ev_snaps, keys::snapshot(Some(&run), Some(1)));
+    only(&rec_evals, keys::eval_result(Some(&run), Some(1)));
+    only(&ev_claims, keys::eval_claim(Some(&run), Some(1)));
     // An observer reads results, but may not subscribe to snapshots at all.
-    only(&watch_evals, keys::eval_result(&run, Some(1)));
+    only(&watch_evals, keys::eval_result(Some(&run), Some(1)));
     assert!(watch_snaps.lock().unwrap().is_empty());
 
     // A worker posing as the coordinator gets no lease requests; the coordinator does.

@@ -180,7 +180,7 @@ impl Shared {
                 if !recent || !codec::decode::<PolicySnapshot>(&bytes).is_ok_and(|s| s.scheduled) {
                     continue;
                 }
-                match put_reliable(session, &keys::snapshot(&run, Some(step)), bytes) {
+                match put_reliable(session, &keys::snapshot(Some(&run), Some(step)), bytes) {
                     Ok(()) => sent += 1,
                     Err(e) => tracing::warn!("re-publishing snapshot {run}@{step}: {e}"),
                 }
@@ -240,7 +240,7 @@ impl Bus {
     pub fn publish_snapshot(&self, snap: &PolicySnapshot, encoded: Vec<u8>) -> Result<()> {
         put_reliable(
             &self.session,
-            &keys::snapshot(&snap.run_id, Some(snap.step)),
+            &keys::snapshot(Some(&snap.run_id), Some(snap.step)),
             encoded,
         )
     }
@@ -248,7 +248,7 @@ impl Bus {
     /// Put training metrics as JSON on `run/{run}/metrics` (and keep them, to answer queries
     /// and to re-send after a reconnection).
     pub fn publish_metrics(&self, m: &TrainingMetrics) -> Result<()> {
-        let key = keys::metrics(&m.run_id);
+        let key = keys::metrics(Some(&m.run_id));
         let bytes = codec::encode_json(m)?;
         *Shared::lock(&self.shared.metrics) = Some((key.clone(), bytes.clone()));
         put_reliable(&self.session, &key, bytes)
@@ -263,7 +263,7 @@ impl Bus {
         let metrics = self.shared.clone();
         self.queryables.push(declare_queryable(
             &self.session,
-            &keys::metrics(run),
+            &keys::metrics(Some(run)),
             move |q| {
                 if let Some((key, bytes)) = Shared::lock(&metrics.metrics).clone()
                     && let Err(e) = q.reply(key.clone(), bytes).wait()
@@ -272,7 +272,7 @@ impl Bus {
                 }
             },
         )?);
-        let key = keys::snapshot(run, None);
+        let key = keys::snapshot(Some(run), None);
         let queryable = self
             .session
             .declare_queryable(&key)
@@ -292,7 +292,7 @@ impl Bus {
                     };
                     let wanted = query.key_expr().clone();
                     for (step, path) in stored_snapshots(&dir) {
-                        let k = keys::snapshot(&run, Some(step));
+                        let k = keys::snapshot(Some(&run), Some(step));
                         let Ok(ke) = zenoh::key_expr::KeyExpr::try_from(k.clone()) else { continue };
                         if !wanted.intersects(&ke) {
                             continue;
@@ -445,10 +445,10 @@ pub fn fetch_snapshots(
     run: &Id,
     timeout: std::time::Duration,
 ) -> Result<Vec<PolicySnapshot>> {
-    fetch_snapshots_matching(session, &keys::snapshot(run, None), timeout)
+    fetch_snapshots_matching(session, &keys::snapshot(Some(run), None), timeout)
 }
 
-/// Fetch every stored snapshot whose key matches `key` (e.g. [`keys::all_snapshots`]) from
+/// Fetch every stored snapshot whose key matches `key` (e.g. `keys::snapshot(None, None)`) from
 /// the learners' stores, sorted by (run, step) and without duplicates.
 pub fn fetch_snapshots_matching(
     session: &zenoh::Session,
@@ -540,7 +540,7 @@ pub fn declare_alive(
     role: keys::NodeRole,
     node: &Id,
 ) -> Result<zenoh::liveliness::LivelinessToken> {
-    let key = keys::alive(role, node);
+    let key = keys::alive(role, Some(node));
     session
         .liveliness()
         .declare_token(&key)
@@ -605,7 +605,7 @@ pub fn default_node_id(prefix: &str) -> Id {
 pub mod samples {
     use mcp_proto::codec;
     use mcp_proto::keys::{self, Id};
-    use mcp_proto::msg::{EvalResult, PolicySnapshot, TrainingMetrics};
+    use mcp_proto::msg::{EvalClaim, EvalResult, PolicySnapshot, TrainingMetrics};
 
     fn check_run_step(key: &str, what: &str, run: &Id, step: u64) -> Result<(), String> {
         match keys::parse_run_step(key, what) {
@@ -621,6 +621,12 @@ pub mod samples {
         check_run_step(key, "snapshot", &s.run_id, s.step).map(|()| s)
     }
 
+    /// An evaluator's claim (bincode) from `run/{run}/eval-claim/{step}`.
+    pub fn claim(key: &str, bytes: &[u8]) -> Result<EvalClaim, String> {
+        let c: EvalClaim = codec::decode(bytes).map_err(|e| e.to_string())?;
+        check_run_step(key, "eval-claim", &c.run_id, c.step).map(|()| c)
+    }
+
     /// An evaluation result (JSON) from `run/{run}/eval/{step}`.
     pub fn eval_result(key: &str, bytes: &[u8]) -> Result<EvalResult, String> {
         let r: EvalResult = codec::decode_json(bytes).map_err(|e| e.to_string())?;
@@ -630,7 +636,7 @@ pub mod samples {
     /// Training metrics (JSON) from `run/{run}/metrics`.
     pub fn metrics(key: &str, bytes: &[u8]) -> Result<TrainingMetrics, String> {
         let m: TrainingMetrics = codec::decode_json(bytes).map_err(|e| e.to_string())?;
-        if key == keys::metrics(&m.run_id) {
+        if key == keys::metrics(Some(&m.run_id)) {
             Ok(m)
         } else {
             Err(format!("metrics of run {} on `{key}`", m.run_id))
@@ -659,7 +665,7 @@ pub fn watch_alive(
     role: keys::NodeRole,
     f: impl Fn(Id, bool) + Send + Sync + 'static,
 ) -> Result<zenoh::pubsub::Subscriber<()>> {
-    let key = keys::all_alive(role);
+    let key = keys::alive(role, None);
     session
         .liveliness()
         .declare_subscriber(&key)
@@ -721,7 +727,7 @@ pub fn access_control(users: &[(keys::NodeRole, String)]) -> serde_json::Value {
             "messages": ["put", "delete", "declare_subscriber", "query", "declare_queryable",
                          "reply", "liveliness_token", "declare_liveliness_subscriber",
                          "liveliness_query"],
-            "key_exprs": [format!("{}/**", keys::root())],
+            "key_exprs": [keys::everything()],
         }));
         ids.push(out);
         subjects.push(json!({ "id": name, "usernames": [user] }));
@@ -734,4 +740,52 @@ pub fn access_control(users: &[(keys::NodeRole, String)]) -> serde_json::Value {
         "subjects": subjects,
         "policies": policies,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use mcp_proto::msg::{ClaimKind, EvalClaim};
+
+    #[test]
+    fn a_claim_is_used_only_on_its_own_key() {
+        let run = Id::new("r").unwrap();
+        let c = EvalClaim {
+            run_id: run.clone(),
+            step: 40,
+            evaluator_id: Id::new("ev").unwrap(),
+            kind: ClaimKind::Started,
+            unix_ms: 1,
+        };
+        let bytes = codec::encode(&c).unwrap();
+        assert_eq!(
+            samples::claim(&keys::eval_claim(Some(&run), Some(40)), &bytes).unwrap(),
+            c
+        );
+        // Filed under another step, or on a result key, or garbage: dropped, not used.
+        assert!(samples::claim(&keys::eval_claim(Some(&run), Some(60)), &bytes).is_err());
+        assert!(samples::claim(&keys::eval_result(Some(&run), Some(40)), &bytes).is_err());
+        assert!(samples::claim(&keys::eval_claim(Some(&run), Some(40)), b"junk").is_err());
+    }
+
+    #[test]
+    fn every_role_gets_a_policy_and_the_acl_denies_by_default() {
+        let users: Vec<_> = keys::NodeRole::ALL
+            .iter()
+            .map(|r| (*r, format!("u-{}", r.as_str())))
+            .collect();
+        let acl = access_control(&users);
+        assert_eq!(acl["default_permission"], "deny");
+        assert_eq!(acl["policies"].as_array().unwrap().len(), users.len());
+        let subjects = acl["subjects"].as_array().unwrap();
+        assert!(subjects.iter().any(|s| s["usernames"][0] == "u-evaluator"));
+        // The observer has no ingress rule that lets it publish or answer.
+        let rules = acl["rules"].as_array().unwrap();
+        assert!(
+            !rules
+                .iter()
+                .any(|r| r["id"] == "watcher-publish" || r["id"] == "watcher-answer")
+        );
+    }
 }

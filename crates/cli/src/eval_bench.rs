@@ -79,7 +79,7 @@ fn wait_ready(session: &zenoh::Session, n: usize) -> Result<()> {
     loop {
         let replies = session
             .liveliness()
-            .get(keys::all_alive(mcp_proto::keys::NodeRole::Evaluator))
+            .get(keys::alive(mcp_proto::keys::NodeRole::Evaluator, None))
             .timeout(Duration::from_secs(1))
             .wait()
             .map_err(|e| anyhow::anyhow!("liveliness query: {e}"))?;
@@ -118,7 +118,7 @@ impl Publisher {
         )?;
         mcp_bus::put_reliable(
             session,
-            &keys::snapshot(run, Some(step)),
+            &keys::snapshot(Some(run), Some(step)),
             mcp_proto::codec::encode(&snap)?,
         )?;
         Ok(())
@@ -175,7 +175,7 @@ pub fn bench_eval(a: BenchEvalArgs) -> Result<()> {
     let session = mcp_bus::open_client(&endpoint)?;
     let (tx, rx) = mpsc::channel::<EvalResult>();
     let _sub = session
-        .declare_subscriber(format!("{}/run/*/eval/*", keys::root()))
+        .declare_subscriber(keys::eval_result(None, None))
         .callback(move |s| {
             if let Ok(r) =
                 mcp_bus::samples::eval_result(s.key_expr().as_str(), &s.payload().to_bytes())

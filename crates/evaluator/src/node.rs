@@ -85,49 +85,47 @@ pub fn run(
     let (tx, rx) = mpsc::channel::<Event>();
     let dropped = Dropped(Arc::new(Mutex::new(0)));
     let run_part = cfg.run.as_ref().map_or("*".to_owned(), |r| r.to_string());
-    let root = keys::root();
-    let snap_key = format!("{root}/run/{run_part}/snapshot/*");
-    let claim_key = format!("{root}/run/{run_part}/eval-claim/*");
-    let result_key = format!("{root}/run/{run_part}/eval/*");
+    let snap_key = keys::snapshot(cfg.run.as_ref(), None);
+    let claim_key = keys::eval_claim(cfg.run.as_ref(), None);
+    let result_key = keys::eval_result(cfg.run.as_ref(), None);
 
     // Subscriptions first, so nothing published during the catch-up below is missed.
-    let subs = vec![
-        {
-            let (tx, dropped) = (tx.clone(), dropped.clone());
-            mcp_bus::subscribe(&session, &snap_key, move |key, bytes| {
-                match mcp_bus::samples::snapshot(key, &bytes) {
-                    Ok(snap) => {
-                        let _ = tx.send(Event::Snapshot(Arc::new(snap)));
+    let subs =
+        vec![
+            {
+                let (tx, dropped) = (tx.clone(), dropped.clone());
+                mcp_bus::subscribe(&session, &snap_key, move |key, bytes| {
+                    match mcp_bus::samples::snapshot(key, &bytes) {
+                        Ok(snap) => {
+                            let _ = tx.send(Event::Snapshot(Arc::new(snap)));
+                        }
+                        Err(e) => dropped.drop_msg(key, e),
                     }
-                    Err(e) => dropped.drop_msg(key, e),
-                }
-            })?
-        },
-        {
-            let (tx, dropped) = (tx.clone(), dropped.clone());
-            mcp_bus::subscribe(
-                &session,
-                &claim_key,
-                move |key, bytes| match codec::decode::<EvalClaim>(&bytes) {
-                    Ok(c) => {
-                        let _ = tx.send(Event::Claim(c));
+                })?
+            },
+            {
+                let (tx, dropped) = (tx.clone(), dropped.clone());
+                mcp_bus::subscribe(&session, &claim_key, move |key, bytes| {
+                    match mcp_bus::samples::claim(key, &bytes) {
+                        Ok(c) => {
+                            let _ = tx.send(Event::Claim(c));
+                        }
+                        Err(e) => dropped.drop_msg(key, e),
                     }
-                    Err(e) => dropped.drop_msg(key, e),
-                },
-            )?
-        },
-        {
-            let (tx, dropped) = (tx.clone(), dropped.clone());
-            mcp_bus::subscribe(&session, &result_key, move |key, bytes| {
-                match mcp_bus::samples::eval_result(key, &bytes) {
-                    Ok(r) => {
-                        let _ = tx.send(Event::Result(r));
+                })?
+            },
+            {
+                let (tx, dropped) = (tx.clone(), dropped.clone());
+                mcp_bus::subscribe(&session, &result_key, move |key, bytes| {
+                    match mcp_bus::samples::eval_result(key, &bytes) {
+                        Ok(r) => {
+                            let _ = tx.send(Event::Result(r));
+                        }
+                        Err(e) => dropped.drop_msg(key, e),
                     }
-                    Err(e) => dropped.drop_msg(key, e),
-                }
-            })?
-        },
-    ];
+                })?
+            },
+        ];
     let _alive_sub = {
         let tx = tx.clone();
         mcp_bus::watch_alive(&session, NodeRole::Evaluator, move |id, alive| {
@@ -267,7 +265,7 @@ fn catch_up(session: &zenoh::Session, k: &CatchUpKeys, dropped: &Dropped) -> Res
         }
     }
     for (key, bytes) in mcp_bus::query_others(session, &k.claim, k.wait)? {
-        match codec::decode::<EvalClaim>(&bytes) {
+        match mcp_bus::samples::claim(&key, &bytes) {
             Ok(c) => out.push(Event::Claim(c)),
             Err(e) => dropped.drop_msg(&key, e),
         }
@@ -289,7 +287,7 @@ const REJOIN_GRACE: Duration = Duration::from_secs(5);
 
 impl Control<'_> {
     fn publish_claim(&self, c: &EvalClaim) {
-        let key = keys::eval_claim(&c.run_id, Some(c.step));
+        let key = keys::eval_claim(Some(&c.run_id), Some(c.step));
         match codec::encode(c) {
             Ok(bytes) => {
                 if let Err(e) = put_reliable(self.session, &key, bytes) {
@@ -416,13 +414,13 @@ impl Control<'_> {
             }
             Event::ClaimQuery(q) => {
                 for c in self.ledger.my_claims(unix_ms()) {
-                    let key = keys::eval_claim(&c.run_id, Some(c.step));
+                    let key = keys::eval_claim(Some(&c.run_id), Some(c.step));
                     reply_if_matching(&q, &key, codec::encode(&c));
                 }
             }
             Event::ResultQuery(q) => {
                 for r in self.ledger.results() {
-                    let key = keys::eval_result(&r.run_id, Some(r.step));
+                    let key = keys::eval_result(Some(&r.run_id), Some(r.step));
                     reply_if_matching(&q, &key, codec::encode_json(r));
                 }
             }
@@ -451,7 +449,11 @@ impl Control<'_> {
                     ..o.result(&key.0, self.cfg.protocol, self.ledger.me(), self.cfg.seed)
                 };
                 let bytes = codec::encode_json(&r)?;
-                put_reliable(self.session, &keys::eval_result(&key.0, Some(key.1)), bytes)?;
+                put_reliable(
+                    self.session,
+                    &keys::eval_result(Some(&key.0), Some(key.1)),
+                    bytes,
+                )?;
                 println!("{} {}", key.0, o.summary_line());
                 self.ledger.on_result(r);
                 self.summary.evaluated.push(key);
@@ -508,7 +510,7 @@ impl Control<'_> {
                         Ok(b) => {
                             if let Err(e) = put_reliable(
                                 self.session,
-                                &keys::eval_result(&r.run_id, Some(r.step)),
+                                &keys::eval_result(Some(&r.run_id), Some(r.step)),
                                 b,
                             ) {
                                 tracing::warn!("re-publishing a result: {e}");
@@ -565,7 +567,10 @@ impl Control<'_> {
             status,
         };
         if let Ok(bytes) = codec::encode_json(&hb) {
-            let _ = self.session.put(keys::heartbeat(&hb.node_id), bytes).wait();
+            let _ = self
+                .session
+                .put(keys::heartbeat(Some(&hb.node_id)), bytes)
+                .wait();
         }
     }
 }

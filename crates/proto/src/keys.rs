@@ -120,44 +120,50 @@ pub fn root() -> String {
     format!("mcp/v{SCHEMA_VERSION}")
 }
 
+/// Every key of the service (`mcp/v{N}/**`).
+pub fn everything() -> String {
+    format!("{}/**", root())
+}
+
 /// A step segment or `*` when matching every step.
 fn step_part(step: Option<u64>) -> String {
     step.map_or_else(|| "*".to_owned(), |s| s.to_string())
 }
 
-/// `run/{run}/snapshot/{step}`; `step = None` matches every snapshot of the run.
-pub fn snapshot(run: &Id, step: Option<u64>) -> String {
-    format!("{}/run/{run}/snapshot/{}", root(), step_part(step))
+/// An id segment or `*` when matching every id.
+fn id_part(id: Option<&Id>) -> String {
+    id.map_or_else(|| "*".to_owned(), |i| i.to_string())
 }
 
-/// Snapshots of every run.
-pub fn all_snapshots() -> String {
-    format!("{}/run/*/snapshot/*", root())
+/// `run/{run}/snapshot/{step}`; `None` matches every run or step.
+pub fn snapshot(run: Option<&Id>, step: Option<u64>) -> String {
+    format!(
+        "{}/run/{}/snapshot/{}",
+        root(),
+        id_part(run),
+        step_part(step)
+    )
 }
 
-/// Training metrics of one run.
-pub fn metrics(run: &Id) -> String {
-    format!("{}/run/{run}/metrics", root())
+/// Training metrics of one run (`None`: of every run).
+pub fn metrics(run: Option<&Id>) -> String {
+    format!("{}/run/{}/metrics", root(), id_part(run))
 }
 
-/// Training metrics of every run.
-pub fn all_metrics() -> String {
-    format!("{}/run/*/metrics", root())
+/// Evaluation result of one snapshot; `None` matches every run or step.
+pub fn eval_result(run: Option<&Id>, step: Option<u64>) -> String {
+    format!("{}/run/{}/eval/{}", root(), id_part(run), step_part(step))
 }
 
-/// Evaluation result of one snapshot; `step = None` matches every result of the run.
-pub fn eval_result(run: &Id, step: Option<u64>) -> String {
-    format!("{}/run/{run}/eval/{}", root(), step_part(step))
-}
-
-/// Evaluation results of every run.
-pub fn all_eval_results() -> String {
-    format!("{}/run/*/eval/*", root())
-}
-
-/// An evaluator's claim on a snapshot (so that each snapshot is evaluated once).
-pub fn eval_claim(run: &Id, step: Option<u64>) -> String {
-    format!("{}/run/{run}/eval-claim/{}", root(), step_part(step))
+/// An evaluator's claim on a snapshot (so that each snapshot is evaluated once); `None`
+/// matches every run or step.
+pub fn eval_claim(run: Option<&Id>, step: Option<u64>) -> String {
+    format!(
+        "{}/run/{}/eval-claim/{}",
+        root(),
+        id_part(run),
+        step_part(step)
+    )
 }
 
 /// Where workers ask the coordinator of a sweep for a lease.
@@ -165,34 +171,24 @@ pub fn lease_request(sweep: &Id) -> String {
     format!("{}/sweep/{sweep}/lease-request", root())
 }
 
-/// Where a worker reports a trial's outcome.
-pub fn trial_result(sweep: &Id, trial: &Id) -> String {
-    format!("{}/sweep/{sweep}/trial/{trial}/result", root())
+/// Where a worker reports a trial's outcome (`None`: every trial of the sweep).
+pub fn trial_result(sweep: &Id, trial: Option<&Id>) -> String {
+    format!("{}/sweep/{sweep}/trial/{}/result", root(), id_part(trial))
 }
 
-/// Every trial result of a sweep.
-pub fn all_trial_results(sweep: &Id) -> String {
-    format!("{}/sweep/{sweep}/trial/*/result", root())
+/// Live progress of a sweep (`None`: of every sweep).
+pub fn sweep_progress(sweep: Option<&Id>) -> String {
+    format!("{}/sweep/{}/progress", root(), id_part(sweep))
 }
 
-/// Live progress of a sweep.
-pub fn sweep_progress(sweep: &Id) -> String {
-    format!("{}/sweep/{sweep}/progress", root())
+/// A node's heartbeat (`None`: every node's).
+pub fn heartbeat(node: Option<&Id>) -> String {
+    format!("{}/node/{}/heartbeat", root(), id_part(node))
 }
 
-/// A node's heartbeat.
-pub fn heartbeat(node: &Id) -> String {
-    format!("{}/node/{node}/heartbeat", root())
-}
-
-/// A node's liveliness token.
-pub fn alive(role: NodeRole, node: &Id) -> String {
-    format!("{}/alive/{}/{node}", root(), role.as_str())
-}
-
-/// Every liveliness token of one role.
-pub fn all_alive(role: NodeRole) -> String {
-    format!("{}/alive/{}/*", root(), role.as_str())
+/// A node's liveliness token (`None`: every token of the role).
+pub fn alive(role: NodeRole, node: Option<&Id>) -> String {
+    format!("{}/alive/{}/{}", root(), role.as_str(), id_part(node))
 }
 
 /// What one role may send on the bus, as key expressions per kind of message. With
@@ -232,19 +228,19 @@ fn any(path: &str) -> String {
 /// - an observer (`mcp watch`) only reads.
 pub fn grants(role: NodeRole) -> Grants {
     let (snap, metrics, eval, claim) = (
-        any("run/*/snapshot/*"),
-        any("run/*/metrics"),
-        any("run/*/eval/*"),
-        any("run/*/eval-claim/*"),
+        snapshot(None, None),
+        self::metrics(None),
+        eval_result(None, None),
+        eval_claim(None, None),
     );
     let (lease, trial, progress, beat) = (
         any("sweep/*/lease-request"),
         any("sweep/*/trial/*/result"),
-        any("sweep/*/progress"),
-        any("node/*/heartbeat"),
+        sweep_progress(None),
+        heartbeat(None),
     );
     let v = |ks: &[&String]| ks.iter().map(|k| (*k).clone()).collect::<Vec<_>>();
-    let token = vec![all_alive(role)];
+    let token = vec![alive(role, None)];
     match role {
         NodeRole::Learner => Grants {
             publish: v(&[&snap, &metrics]),
@@ -258,7 +254,7 @@ pub fn grants(role: NodeRole) -> Grants {
             query: v(&[&snap, &claim, &eval]),
             answer: v(&[&claim, &eval]),
             token,
-            watch: vec![all_alive(NodeRole::Evaluator)],
+            watch: vec![alive(NodeRole::Evaluator, None)],
         },
         NodeRole::Worker => {
             let learner = grants(NodeRole::Learner);
@@ -273,7 +269,7 @@ pub fn grants(role: NodeRole) -> Grants {
             publish: v(&[&progress]),
             answer: v(&[&lease, &trial]),
             token,
-            watch: vec![all_alive(NodeRole::Worker)],
+            watch: vec![alive(NodeRole::Worker, None)],
             ..Grants::default()
         },
         NodeRole::Recorder => Grants {
@@ -337,12 +333,12 @@ mod tests {
     #[test]
     fn keys_round_trip() {
         let run = Id::new("mcp-drawer-open-s0").unwrap();
-        let k = snapshot(&run, Some(5000));
+        let k = snapshot(Some(&run), Some(5000));
         assert_eq!(k, "mcp/v2/run/mcp-drawer-open-s0/snapshot/5000");
         assert_eq!(parse_run_step(&k, "snapshot"), Some((run.clone(), 5000)));
         assert_eq!(parse_run_step(&k, "eval"), None);
         assert_eq!(
-            parse_run_step(&eval_result(&run, Some(7)), "eval"),
+            parse_run_step(&eval_result(Some(&run), Some(7)), "eval"),
             Some((run.clone(), 7))
         );
         assert_eq!(
@@ -352,7 +348,7 @@ mod tests {
         // A key of another schema version is not ours.
         assert_eq!(parse_run_step("mcp/v1/run/x/snapshot/1", "snapshot"), None);
         assert_eq!(
-            snapshot(&run, None),
+            snapshot(Some(&run), None),
             "mcp/v2/run/mcp-drawer-open-s0/snapshot/*"
         );
     }
@@ -360,7 +356,10 @@ mod tests {
     #[test]
     fn only_learners_publish_snapshots_and_only_evaluators_results() {
         let run = Id::new("r").unwrap();
-        let (snap, result) = (snapshot(&run, Some(5)), eval_result(&run, Some(5)));
+        let (snap, result) = (
+            snapshot(Some(&run), Some(5)),
+            eval_result(Some(&run), Some(5)),
+        );
         // The grants are key expressions with `*` segments; these keys match them.
         let matches = |pattern: &str, key: &str| {
             let (p, k): (Vec<_>, Vec<_>) = (pattern.split('/').collect(), key.split('/').collect());

@@ -217,9 +217,8 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
     let session = mcp_bus::open_client(&cfg.router)?;
     let me = mcp_bus::default_node_id("recorder");
     let part = cfg.run.as_ref().map_or("*".to_owned(), |r| r.to_string());
-    let root = keys::root();
-    let metrics_key = format!("{root}/run/{part}/metrics");
-    let eval_key = format!("{root}/run/{part}/eval/*");
+    let metrics_key = keys::metrics(cfg.run.as_ref());
+    let eval_key = keys::eval_result(cfg.run.as_ref(), None);
     let (tx, rx) = mpsc::channel::<Event>();
     let dropped = Arc::new(std::sync::atomic::AtomicU64::new(0));
     // Decoded samples go to the loop; anything else is counted and logged.
@@ -358,7 +357,7 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
             Ok(Event::Query(q)) => {
                 for (run, v) in &views.runs {
                     for r in v.evals.values() {
-                        let key = keys::eval_result(run, Some(r.step));
+                        let key = keys::eval_result(Some(run), Some(r.step));
                         let Ok(ke) = zenoh::key_expr::KeyExpr::try_from(key) else {
                             continue;
                         };

@@ -187,12 +187,10 @@ fn redraw(out: &mut dyn Write, drawn: usize, lines: &[String]) -> Result<usize> 
 /// Watches until `stop`, the timeout, or (with `until_complete`) completion.
 pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> Result<WatchEnd> {
     let session = mcp_bus::open_client(&cfg.router)?;
-    let part = cfg.run.as_ref().map_or("*".to_owned(), |r| r.to_string());
-    let root = keys::root();
-    let metrics_key = format!("{root}/run/{part}/metrics");
-    let eval_key = format!("{root}/run/{part}/eval/*");
-    let beat_key = format!("{root}/node/*/heartbeat");
-    let sweep_key = format!("{root}/sweep/*/progress");
+    let metrics_key = keys::metrics(cfg.run.as_ref());
+    let eval_key = keys::eval_result(cfg.run.as_ref(), None);
+    let beat_key = keys::heartbeat(None);
+    let sweep_key = keys::sweep_progress(None);
     let (tx, rx) = mpsc::channel::<Event>();
     let mut subs = Vec::new();
     for (key, kind) in [

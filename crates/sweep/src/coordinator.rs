@@ -108,7 +108,7 @@ fn serve(
     let sweep = state.sweep.clone();
     let (tx, rx) = mpsc::channel::<Ev>();
     let lease_key = keys::lease_request(&sweep);
-    let result_key = keys::all_trial_results(&sweep);
+    let result_key = keys::trial_result(&sweep, None);
     let mut queryables = Vec::new();
     for (key, is_lease) in [(&lease_key, true), (&result_key, false)] {
         let tx = tx.clone();
@@ -302,7 +302,7 @@ fn serve(
                 p.eta_s = Some(per * f64::from(p.pending + p.leased));
             }
             if let Ok(b) = codec::encode_json(&p) {
-                let _ = session.put(keys::sweep_progress(&sweep), b).wait();
+                let _ = session.put(keys::sweep_progress(Some(&sweep)), b).wait();
             }
         }
         if state.is_finished() {

@@ -157,7 +157,7 @@ fn report(
         outcome,
     };
     let Ok(bytes) = codec::encode(&r) else { return };
-    let key = keys::trial_result(&cfg.sweep, &r.trial_id);
+    let key = keys::trial_result(&cfg.sweep, Some(&r.trial_id));
     loop {
         match ask::<ResultAck>(session, &key, bytes.clone()) {
             Some(Ok(ResultAck::Recorded)) => {
@@ -299,16 +299,20 @@ fn run_trial(
     let view = Arc::new(Mutex::new(RunView::default()));
     let subs = {
         let (v1, v2) = (view.clone(), view.clone());
-        let m = mcp_bus::subscribe(session, &keys::metrics(&run), move |k, b| {
+        let m = mcp_bus::subscribe(session, &keys::metrics(Some(&run)), move |k, b| {
             if let Ok(m) = mcp_bus::samples::metrics(k, &b) {
                 v1.lock().unwrap_or_else(|p| p.into_inner()).set_metrics(m);
             }
         });
-        let e = mcp_bus::subscribe(session, &keys::eval_result(&run, None), move |k, b| {
-            if let Ok(r) = mcp_bus::samples::eval_result(k, &b) {
-                v2.lock().unwrap_or_else(|p| p.into_inner()).add_eval(r);
-            }
-        });
+        let e = mcp_bus::subscribe(
+            session,
+            &keys::eval_result(Some(&run), None),
+            move |k, b| {
+                if let Ok(r) = mcp_bus::samples::eval_result(k, &b) {
+                    v2.lock().unwrap_or_else(|p| p.into_inner()).add_eval(r);
+                }
+            },
+        );
         match (m, e) {
             (Ok(m), Ok(e)) => (m, e),
             _ => return failed("subscribing to the run".into()),
@@ -482,15 +486,17 @@ fn run_trial(
 /// results (those published before this worker subscribed, or while its link was down).
 fn ask_run(session: &zenoh::Session, run: &Id, view: &Mutex<RunView>) {
     let wait = Duration::from_secs(2);
-    for (k, b) in mcp_bus::query_others(session, &keys::metrics(run), wait).unwrap_or_default() {
+    for (k, b) in
+        mcp_bus::query_others(session, &keys::metrics(Some(run)), wait).unwrap_or_default()
+    {
         if let Ok(m) = mcp_bus::samples::metrics(&k, &b) {
             view.lock()
                 .unwrap_or_else(|p| p.into_inner())
                 .set_metrics(m);
         }
     }
-    for (k, b) in
-        mcp_bus::query_others(session, &keys::eval_result(run, None), wait).unwrap_or_default()
+    for (k, b) in mcp_bus::query_others(session, &keys::eval_result(Some(run), None), wait)
+        .unwrap_or_default()
     {
         if let Ok(r) = mcp_bus::samples::eval_result(&k, &b) {
             view.lock().unwrap_or_else(|p| p.into_inner()).add_eval(r);
