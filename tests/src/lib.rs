@@ -182,8 +182,22 @@ pub fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) {
 
 /// A small real Meta-World dataset with preferences, made by the `mcp` commands themselves.
 pub fn small_dataset(dir: &Path) -> (String, String) {
-    let data = dir.join("data.npz").display().to_string();
-    let prefs = dir.join("prefs.npz").display().to_string();
+    small_dataset_named(dir, "data", 3)
+}
+
+/// The same, as `<name>.npz` and `<name>-prefs.npz` from the data seed `seed` (the
+/// preferences always from seed 3); `data` gives `data.npz` and `prefs.npz`.
+pub fn small_dataset_named(dir: &Path, name: &str, seed: u64) -> (String, String) {
+    let (data, prefs) = if name == "data" {
+        (dir.join("data.npz"), dir.join("prefs.npz"))
+    } else {
+        (
+            dir.join(format!("{name}.npz")),
+            dir.join(format!("{name}-prefs.npz")),
+        )
+    };
+    let (data, prefs) = (data.display().to_string(), prefs.display().to_string());
+    let seed = seed.to_string();
     run_ok(&[
         "gen-data",
         "--task",
@@ -191,7 +205,7 @@ pub fn small_dataset(dir: &Path) -> (String, String) {
         "--episodes",
         "6",
         "--seed",
-        "3",
+        &seed,
         "--workers",
         "2",
         "--out",
@@ -245,4 +259,15 @@ pub fn fast_train_args(data: &str, prefs: &str, run_dir: &str, steps: u64) -> Ve
     .iter()
     .map(|s| s.to_string())
     .collect()
+}
+
+/// The `step` of every JSON line of a file (e.g. a recorder's `evals.jsonl`); none when the
+/// file does not exist yet.
+pub fn jsonl_steps(path: &Path) -> Vec<u64> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| v["step"].as_u64())
+        .collect()
 }

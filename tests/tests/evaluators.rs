@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use mcp_integration::{
-    Proc, fast_train_args, repo_root, router, small_dataset, venv_python, wait_until,
+    Proc, fast_train_args, jsonl_steps, repo_root, router, small_dataset, venv_python, wait_until,
 };
 use mcp_proto::codec;
 use mcp_proto::keys::{self, Id};
@@ -148,15 +148,6 @@ fn publish_garbage(session: &zenoh::Session, run: &Id) {
         &keys::metrics(Some(run)),
         b"\x00\x01garbage".to_vec(),
     );
-}
-
-fn read_jsonl_steps(path: &Path) -> Vec<u64> {
-    std::fs::read_to_string(path)
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| v["step"].as_u64())
-        .collect()
 }
 
 #[test]
@@ -300,9 +291,9 @@ fn two_evaluators_evaluate_each_snapshot_once_through_kill_and_garbage() {
     let jsonl = rec_dir.join(run.as_str()).join("evals.jsonl");
     wait_until(Duration::from_secs(30), || {
         rec_dir.join(run.as_str()).join("curve.png").exists()
-            && read_jsonl_steps(&jsonl).len() == schedule.len()
+            && jsonl_steps(&jsonl).len() == schedule.len()
     });
-    let mut steps = read_jsonl_steps(&jsonl);
+    let mut steps = jsonl_steps(&jsonl);
     steps.sort_unstable();
     assert_eq!(steps, schedule);
     let csv = std::fs::read_to_string(rec_dir.join(run.as_str()).join("evals.csv")).unwrap();

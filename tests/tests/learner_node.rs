@@ -184,32 +184,7 @@ fn a_mistyped_task_or_another_datasets_preferences_are_refused_before_training()
     let dir = tmp.path();
     let (data, prefs) = small_dataset(dir);
     // A second dataset of the same size (same episodes, another seed).
-    let other = dir.join("other.npz").display().to_string();
-    let other_prefs = dir.join("other-prefs.npz").display().to_string();
-    mcp_integration::run_ok(&[
-        "gen-data",
-        "--task",
-        "drawer-open",
-        "--episodes",
-        "6",
-        "--seed",
-        "4",
-        "--workers",
-        "2",
-        "--out",
-        &other,
-    ]);
-    mcp_integration::run_ok(&[
-        "gen-prefs",
-        "--data",
-        &other,
-        "-n",
-        "120",
-        "--seed",
-        "3",
-        "--out",
-        &other_prefs,
-    ]);
+    let (_, other_prefs) = mcp_integration::small_dataset_named(dir, "other", 4);
     let train = |prefs: &str, task: &str| {
         let run_dir = dir.join(format!("run-{task}")).display().to_string();
         let mut args = fast_train_args(&data, prefs, &run_dir, 20);

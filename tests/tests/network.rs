@@ -7,19 +7,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use mcp_integration::{Proc, free_port, router_at, small_dataset, wait_until};
+use mcp_integration::{Proc, free_port, jsonl_steps, router_at, small_dataset, wait_until};
 
 fn read(path: &Path) -> String {
     std::fs::read_to_string(path).unwrap_or_default()
-}
-
-/// Steps in a JSON-lines file (the recorder's `evals.jsonl`).
-fn jsonl_steps(path: &Path) -> Vec<u64> {
-    read(path)
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| v["step"].as_u64())
-        .collect()
 }
 
 /// Steps an evaluator says it evaluated: its stdout lines `<run> step N: …`.

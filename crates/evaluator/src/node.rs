@@ -90,42 +90,32 @@ pub fn run(
     let result_key = keys::eval_result(cfg.run.as_ref(), None);
 
     // Subscriptions first, so nothing published during the catch-up below is missed.
-    let subs =
-        vec![
-            {
-                let (tx, dropped) = (tx.clone(), dropped.clone());
-                mcp_bus::subscribe(&session, &snap_key, move |key, bytes| {
-                    match mcp_bus::samples::snapshot(key, &bytes) {
-                        Ok(snap) => {
-                            let _ = tx.send(Event::Snapshot(Arc::new(snap)));
-                        }
-                        Err(e) => dropped.drop_msg(key, e),
-                    }
-                })?
-            },
-            {
-                let (tx, dropped) = (tx.clone(), dropped.clone());
-                mcp_bus::subscribe(&session, &claim_key, move |key, bytes| {
-                    match mcp_bus::samples::claim(key, &bytes) {
-                        Ok(c) => {
-                            let _ = tx.send(Event::Claim(c));
-                        }
-                        Err(e) => dropped.drop_msg(key, e),
-                    }
-                })?
-            },
-            {
-                let (tx, dropped) = (tx.clone(), dropped.clone());
-                mcp_bus::subscribe(&session, &result_key, move |key, bytes| {
-                    match mcp_bus::samples::eval_result(key, &bytes) {
-                        Ok(r) => {
-                            let _ = tx.send(Event::Result(r));
-                        }
-                        Err(e) => dropped.drop_msg(key, e),
-                    }
-                })?
-            },
-        ];
+    let subs = vec![
+        forward(
+            &session,
+            &snap_key,
+            &tx,
+            &dropped,
+            mcp_bus::samples::snapshot,
+            |s| Event::Snapshot(Arc::new(s)),
+        )?,
+        forward(
+            &session,
+            &claim_key,
+            &tx,
+            &dropped,
+            mcp_bus::samples::claim,
+            Event::Claim,
+        )?,
+        forward(
+            &session,
+            &result_key,
+            &tx,
+            &dropped,
+            mcp_bus::samples::eval_result,
+            Event::Result,
+        )?,
+    ];
     let _alive_sub = {
         let tx = tx.clone();
         mcp_bus::watch_alive(&session, NodeRole::Evaluator, move |id, alive| {
@@ -222,6 +212,29 @@ pub fn run(
         .wait()
         .map_err(|e| mcp_bus::BusError::op("close", "", e))?;
     outcome.map(|()| summary)
+}
+
+/// Subscribes to `key`: samples that `decode` accepts go to the control loop as `wrap(…)`,
+/// the others are counted and logged.
+fn forward<T: 'static>(
+    session: &zenoh::Session,
+    key: &str,
+    tx: &Sender<Event>,
+    dropped: &Dropped,
+    decode: fn(&str, &[u8]) -> std::result::Result<T, String>,
+    wrap: fn(T) -> Event,
+) -> Result<zenoh::pubsub::Subscriber<()>> {
+    let (tx, dropped) = (tx.clone(), dropped.clone());
+    Ok(mcp_bus::subscribe(
+        session,
+        key,
+        move |key, bytes| match decode(key, &bytes) {
+            Ok(v) => {
+                let _ = tx.send(wrap(v));
+            }
+            Err(e) => dropped.drop_msg(key, e),
+        },
+    )?)
 }
 
 struct Control<'a> {

@@ -5,18 +5,6 @@
 
 use crate::{BridgeConfig, BridgeError, Result, SimWorker};
 
-/// The eight Meta-World tasks of the paper's Table 2, in its order.
-pub const PAPER_TASKS: [&str; 8] = [
-    "button-press-topdown",
-    "box-close",
-    "sweep",
-    "button-press-topdown-wall",
-    "dial-turn",
-    "sweep-into",
-    "drawer-open",
-    "lever-pull",
-];
-
 /// Every Meta-World v3 task of the pinned `metaworld` package, without its version suffix:
 /// the paper's first, then the others by name (the Python side's `metaworld_tasks()`; a test
 /// keeps the two equal).
@@ -72,6 +60,10 @@ pub const METAWORLD_TASKS: [&str; 50] = [
     "window-close",
     "window-open",
 ];
+
+/// The eight Meta-World tasks of the paper's Table 2, in its order (the first of
+/// [`METAWORLD_TASKS`]).
+pub const PAPER_TASKS: &[&str] = METAWORLD_TASKS.as_slice().split_at(8).0;
 
 /// The Meta-World task `name` means (`lever-pull`, `lever-pull-v2` and `lever-pull-v3` are
 /// all `lever-pull`), if it is one.
