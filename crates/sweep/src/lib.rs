@@ -21,6 +21,8 @@ pub enum SweepError {
     Bus(#[from] mcp_bus::BusError),
     #[error("{0}")]
     Node(String),
+    #[error(transparent)]
+    Id(#[from] mcp_proto::keys::IdError),
     #[error("{}: {source}", path.display())]
     Io {
         path: std::path::PathBuf,

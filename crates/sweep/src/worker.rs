@@ -17,7 +17,7 @@ use mcp_recorder::view::RunView;
 use zenoh::Wait;
 
 use crate::spec::value_text;
-use crate::{Result, SweepError};
+use crate::Result;
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
@@ -34,13 +34,6 @@ pub struct WorkerConfig {
     pub mcp_bin: PathBuf,
     /// How long to wait for a finished run's evaluations before failing the trial.
     pub eval_timeout: Duration,
-}
-
-fn werr(problem: impl Into<String>) -> SweepError {
-    SweepError::Journal {
-        file: String::new(),
-        problem: problem.into(),
-    }
 }
 
 /// Asks the coordinator; `None` when nobody answered (the coordinator is down: retry later).
@@ -65,7 +58,7 @@ fn ask<T: mcp_proto::Message>(
 /// Runs the worker until the sweep is finished or `stop` is set.
 pub fn run(cfg: &WorkerConfig, stop: Arc<AtomicBool>) -> Result<usize> {
     let me = match &cfg.id {
-        Some(s) => Id::new(s.clone()).map_err(|e| werr(e.to_string()))?,
+        Some(s) => Id::new(s.clone())?,
         None => mcp_bus::default_node_id("worker"),
     };
     let session = mcp_bus::open_client(&cfg.router)?;
