@@ -607,39 +607,70 @@ pub mod samples {
     use mcp_proto::keys::{self, Id};
     use mcp_proto::msg::{EvalClaim, EvalResult, PolicySnapshot, TrainingMetrics};
 
-    fn check_run_step(key: &str, what: &str, run: &Id, step: u64) -> Result<(), String> {
+    /// Why a sample was not used.
+    #[derive(Debug, thiserror::Error)]
+    pub enum SampleError {
+        /// The payload does not decode, has another schema, or fails its validation.
+        #[error(transparent)]
+        Decode(#[from] mcp_proto::ProtoError),
+        /// The key is not of the message's kind (`what`: `snapshot`, `eval`, …).
+        #[error("`{key}` is not a {what} key")]
+        NotItsKey { key: String, what: &'static str },
+        /// The key names another run (and step) than the payload.
+        #[error("`{key}` names another {what} than the payload's ({payload})")]
+        WrongKey {
+            key: String,
+            what: &'static str,
+            payload: String,
+        },
+    }
+
+    type Result<T> = std::result::Result<T, SampleError>;
+
+    fn check_run_step(key: &str, what: &'static str, run: &Id, step: u64) -> Result<()> {
         match keys::parse_run_step(key, what) {
             Some((r, s)) if r == *run && s == step => Ok(()),
-            Some((r, s)) => Err(format!("key names {r}@{s} but the payload is {run}@{step}")),
-            None => Err(format!("`{key}` is not a {what} key")),
+            Some(_) => Err(SampleError::WrongKey {
+                key: key.into(),
+                what,
+                payload: format!("{run}@{step}"),
+            }),
+            None => Err(SampleError::NotItsKey {
+                key: key.into(),
+                what,
+            }),
         }
     }
 
     /// A policy snapshot (bincode) from `run/{run}/snapshot/{step}`.
-    pub fn snapshot(key: &str, bytes: &[u8]) -> Result<PolicySnapshot, String> {
-        let s: PolicySnapshot = codec::decode(bytes).map_err(|e| e.to_string())?;
+    pub fn snapshot(key: &str, bytes: &[u8]) -> Result<PolicySnapshot> {
+        let s: PolicySnapshot = codec::decode(bytes)?;
         check_run_step(key, "snapshot", &s.run_id, s.step).map(|()| s)
     }
 
     /// An evaluator's claim (bincode) from `run/{run}/eval-claim/{step}`.
-    pub fn claim(key: &str, bytes: &[u8]) -> Result<EvalClaim, String> {
-        let c: EvalClaim = codec::decode(bytes).map_err(|e| e.to_string())?;
+    pub fn claim(key: &str, bytes: &[u8]) -> Result<EvalClaim> {
+        let c: EvalClaim = codec::decode(bytes)?;
         check_run_step(key, "eval-claim", &c.run_id, c.step).map(|()| c)
     }
 
     /// An evaluation result (JSON) from `run/{run}/eval/{step}`.
-    pub fn eval_result(key: &str, bytes: &[u8]) -> Result<EvalResult, String> {
-        let r: EvalResult = codec::decode_json(bytes).map_err(|e| e.to_string())?;
+    pub fn eval_result(key: &str, bytes: &[u8]) -> Result<EvalResult> {
+        let r: EvalResult = codec::decode_json(bytes)?;
         check_run_step(key, "eval", &r.run_id, r.step).map(|()| r)
     }
 
     /// Training metrics (JSON) from `run/{run}/metrics`.
-    pub fn metrics(key: &str, bytes: &[u8]) -> Result<TrainingMetrics, String> {
-        let m: TrainingMetrics = codec::decode_json(bytes).map_err(|e| e.to_string())?;
+    pub fn metrics(key: &str, bytes: &[u8]) -> Result<TrainingMetrics> {
+        let m: TrainingMetrics = codec::decode_json(bytes)?;
         if key == keys::metrics(Some(&m.run_id)) {
             Ok(m)
         } else {
-            Err(format!("metrics of run {} on `{key}`", m.run_id))
+            Err(SampleError::WrongKey {
+                key: key.into(),
+                what: "run",
+                payload: m.run_id.to_string(),
+            })
         }
     }
 }
@@ -764,9 +795,19 @@ mod tests {
             c
         );
         // Filed under another step, or on a result key, or garbage: dropped, not used.
-        assert!(samples::claim(&keys::eval_claim(Some(&run), Some(60)), &bytes).is_err());
-        assert!(samples::claim(&keys::eval_result(Some(&run), Some(40)), &bytes).is_err());
-        assert!(samples::claim(&keys::eval_claim(Some(&run), Some(40)), b"junk").is_err());
+        use samples::SampleError as E;
+        let wrong_step = samples::claim(&keys::eval_claim(Some(&run), Some(60)), &bytes);
+        assert!(
+            matches!(wrong_step, Err(E::WrongKey { .. })),
+            "{wrong_step:?}"
+        );
+        let result_key = samples::claim(&keys::eval_result(Some(&run), Some(40)), &bytes);
+        assert!(
+            matches!(result_key, Err(E::NotItsKey { .. })),
+            "{result_key:?}"
+        );
+        let junk = samples::claim(&keys::eval_claim(Some(&run), Some(40)), b"junk");
+        assert!(matches!(junk, Err(E::Decode(_))), "{junk:?}");
     }
 
     #[test]

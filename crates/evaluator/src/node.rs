@@ -221,7 +221,7 @@ fn forward<T: 'static>(
     key: &str,
     tx: &Sender<Event>,
     dropped: &Dropped,
-    decode: fn(&str, &[u8]) -> std::result::Result<T, String>,
+    decode: fn(&str, &[u8]) -> std::result::Result<T, mcp_bus::samples::SampleError>,
     wrap: fn(T) -> Event,
 ) -> Result<zenoh::pubsub::Subscriber<()>> {
     let (tx, dropped) = (tx.clone(), dropped.clone());

@@ -67,11 +67,17 @@ enum Event {
     Regained,
 }
 
-fn metrics_event(key: &str, bytes: Vec<u8>) -> std::result::Result<Event, String> {
+fn metrics_event(
+    key: &str,
+    bytes: Vec<u8>,
+) -> std::result::Result<Event, mcp_bus::samples::SampleError> {
     decode_metrics(key, &bytes).map(|m| Event::Metrics(m, bytes))
 }
 
-fn eval_event(key: &str, bytes: Vec<u8>) -> std::result::Result<Event, String> {
+fn eval_event(
+    key: &str,
+    bytes: Vec<u8>,
+) -> std::result::Result<Event, mcp_bus::samples::SampleError> {
     decode_eval(key, &bytes).map(|r| Event::Eval(r, bytes))
 }
 
@@ -222,18 +228,19 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
     let (tx, rx) = mpsc::channel::<Event>();
     let dropped = Arc::new(std::sync::atomic::AtomicU64::new(0));
     // Decoded samples go to the loop; anything else is counted and logged.
-    let forward = |decode: fn(&str, Vec<u8>) -> std::result::Result<Event, String>| {
-        let (tx, dropped) = (tx.clone(), dropped.clone());
-        move |key: &str, bytes: Vec<u8>| match decode(key, bytes) {
-            Ok(ev) => {
-                let _ = tx.send(ev);
+    let forward =
+        |decode: fn(&str, Vec<u8>) -> std::result::Result<Event, mcp_bus::samples::SampleError>| {
+            let (tx, dropped) = (tx.clone(), dropped.clone());
+            move |key: &str, bytes: Vec<u8>| match decode(key, bytes) {
+                Ok(ev) => {
+                    let _ = tx.send(ev);
+                }
+                Err(e) => {
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(%key, "dropping message: {e}");
+                }
             }
-            Err(e) => {
-                dropped.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(%key, "dropping message: {e}");
-            }
-        }
-    };
+        };
     let _subs = [
         mcp_bus::subscribe(&session, &metrics_key, forward(metrics_event))?,
         mcp_bus::subscribe(&session, &eval_key, forward(eval_event))?,

@@ -16,6 +16,7 @@ use zenoh::Wait;
 
 use crate::view::{RunView, Views};
 use crate::{RecorderError, Result, decode_eval, decode_metrics};
+use mcp_bus::samples::SampleError;
 
 #[derive(Debug, Clone)]
 pub struct WatchConfig {
@@ -206,10 +207,10 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
                 1 => decode_eval(k, &bytes).map(|r| Event::Eval(r, bytes)),
                 3 => codec::decode_json::<SweepProgress>(&bytes)
                     .map(|p| Event::Sweep(p, bytes))
-                    .map_err(|e| e.to_string()),
+                    .map_err(SampleError::from),
                 _ => codec::decode_json::<Heartbeat>(&bytes)
                     .map(Event::Beat)
-                    .map_err(|e| e.to_string()),
+                    .map_err(SampleError::from),
             };
             match ev {
                 Ok(ev) => {

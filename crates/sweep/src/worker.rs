@@ -16,8 +16,8 @@ use mcp_proto::msg::{Lease, LeaseReply, LeaseRequest, ResultAck, TrialOutcome, T
 use mcp_recorder::view::RunView;
 use zenoh::Wait;
 
-use crate::spec::value_text;
 use crate::Result;
+use crate::spec::value_text;
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
