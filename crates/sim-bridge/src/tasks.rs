@@ -132,11 +132,19 @@ mod tests {
         );
         assert!(gymnasium_like("Ant-v5") && gymnasium_like("ALE/Pong-v5"));
         assert!(!gymnasium_like("ant-v5") && !gymnasium_like("Ant-v") && !gymnasium_like("Ant"));
-        assert!(
-            PAPER_TASKS
-                .iter()
-                .zip(METAWORLD_TASKS)
-                .all(|(a, b)| *a == b)
+        // The paper's eight, in Table 2's order (PAPER_TASKS is cut from the full list).
+        assert_eq!(
+            PAPER_TASKS,
+            [
+                "button-press-topdown",
+                "box-close",
+                "sweep",
+                "button-press-topdown-wall",
+                "dial-turn",
+                "sweep-into",
+                "drawer-open",
+                "lever-pull"
+            ]
         );
     }
 }

@@ -315,6 +315,8 @@ impl SweepSpec {
                 .collect();
         }
         let mut trials = Vec::new();
+        // Task names already checked (a gymnasium id is opened in a Python worker to check it).
+        let mut tasks_ok = BTreeSet::new();
         for (ci, mut params) in configs.into_iter().enumerate() {
             params
                 .entry("algorithm".into())
@@ -328,7 +330,7 @@ impl SweepSpec {
             params
                 .entry("snapshot_every".into())
                 .or_insert(ParamValue::Int(5000));
-            check_trial_fields(&params).map_err(|p| {
+            check_trial_fields(&params, &mut tasks_ok).map_err(|p| {
                 spec_err(
                     file,
                     format!("configuration {ci} ({}): {p}", describe(&params, &varying)),
@@ -431,10 +433,16 @@ pub fn describe(params: &BTreeMap<String, ParamValue>, varying: &[String]) -> St
         .join(" ")
 }
 
-fn check_trial_fields(p: &BTreeMap<String, ParamValue>) -> Result<(), String> {
+fn check_trial_fields(
+    p: &BTreeMap<String, ParamValue>,
+    tasks_ok: &mut BTreeSet<String>,
+) -> Result<(), String> {
     match p.get("task") {
         Some(ParamValue::Str(s)) if !s.is_empty() => {
-            mcp_sim_bridge::tasks::check_task(s).map_err(|e| e.to_string())?;
+            if !tasks_ok.contains(s) {
+                mcp_sim_bridge::tasks::check_task(s).map_err(|e| e.to_string())?;
+                tasks_ok.insert(s.clone());
+            }
         }
         Some(_) => return Err("`task` must be a task name".into()),
         None => return Err("`task` is not set".into()),

@@ -560,19 +560,9 @@ impl Journal {
 
     /// Every event of a journal's whole lines, checked by replaying them.
     pub fn events(path: &Path) -> Result<Vec<Event>> {
-        Self::replay(path)?;
-        let text = std::fs::read_to_string(path).map_err(|e| jerr(path, e.to_string()))?;
-        text.lines()
-            .filter(|l| !l.trim().is_empty())
-            .map(|l| serde_json::from_str(l).map_err(|e| jerr(path, e.to_string())))
-            .collect::<Result<Vec<Event>>>()
-            .map(|mut v| {
-                // A torn last line (no newline) was left out by the replay: leave it out here.
-                if !text.ends_with('\n') {
-                    v.pop();
-                }
-                v
-            })
+        let mut events = Vec::new();
+        Self::replay_each(path, &mut |ev| events.push(ev.clone()))?;
+        Ok(events)
     }
 
     /// The state a journal holds, read without touching the file (a running coordinator
@@ -583,6 +573,11 @@ impl Journal {
 
     /// The state after the journal's whole lines, and the length of those lines.
     fn replay(path: &Path) -> Result<(SweepState, u64)> {
+        Self::replay_each(path, &mut |_| {})
+    }
+
+    /// [`Self::replay`], handing each event of a whole line to `each` as it is applied.
+    fn replay_each(path: &Path, each: &mut dyn FnMut(&Event)) -> Result<(SweepState, u64)> {
         let f = File::open(path).map_err(|e| jerr(path, e.to_string()))?;
         let mut state: Option<SweepState> = None;
         let mut good_len = 0u64;
@@ -615,6 +610,7 @@ impl Journal {
                     .apply(&ev)
                     .map_err(|e| jerr(path, format!("line {n}: {e}")))?,
             }
+            each(&ev);
             good_len += read as u64;
         }
         let state = state.ok_or_else(|| jerr(path, "empty journal"))?;
