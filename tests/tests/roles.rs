@@ -106,7 +106,7 @@ fn each_role_may_send_only_on_its_own_keys() {
 
     // A worker posing as the coordinator gets no lease requests; the coordinator does.
     let sweep = Id::new("roles-sweep").unwrap();
-    let lease_key = keys::lease_request(&sweep);
+    let lease_key = keys::lease_request(Some(&sweep));
     let ask = |session: &zenoh::Session| {
         mcp_bus::query_others(session, &lease_key, Duration::from_secs(2))
             .unwrap()

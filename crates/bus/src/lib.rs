@@ -174,12 +174,9 @@ impl Shared {
                     .ok()
                     .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
                     .is_none_or(|d| d.as_millis() as u64 >= cutoff_ms);
-                let Ok(bytes) = std::fs::read(&path) else {
+                let Some(bytes) = recent.then(|| read_scheduled(&path)).flatten() else {
                     continue;
                 };
-                if !recent || !codec::decode::<PolicySnapshot>(&bytes).is_ok_and(|s| s.scheduled) {
-                    continue;
-                }
                 match put_reliable(session, &keys::snapshot(Some(&run), Some(step)), bytes) {
                     Ok(()) => sent += 1,
                     Err(e) => tracing::warn!("re-publishing snapshot {run}@{step}: {e}"),
@@ -285,7 +282,8 @@ impl Bus {
             .name("snapshot-store".into())
             .spawn(move || {
                 while !flag.load(Ordering::Relaxed) {
-                    let query = match queryable.recv_timeout(std::time::Duration::from_millis(200)) {
+                    let query = match queryable.recv_timeout(std::time::Duration::from_millis(200))
+                    {
                         Ok(Some(q)) => q,
                         Ok(None) => continue,
                         Err(_) => break,
@@ -293,19 +291,16 @@ impl Bus {
                     let wanted = query.key_expr().clone();
                     for (step, path) in stored_snapshots(&dir) {
                         let k = keys::snapshot(Some(&run), Some(step));
-                        let Ok(ke) = zenoh::key_expr::KeyExpr::try_from(k.clone()) else { continue };
+                        let Ok(ke) = zenoh::key_expr::KeyExpr::try_from(k.clone()) else {
+                            continue;
+                        };
                         if !wanted.intersects(&ke) {
                             continue;
                         }
-                        let Ok(bytes) = std::fs::read(&path) else { continue };
-                        match codec::decode::<PolicySnapshot>(&bytes) {
-                            Ok(s) if s.scheduled => {
-                                if let Err(e) = query.reply(ke, bytes).wait() {
-                                    tracing::warn!(key = %k, "store reply failed: {e}");
-                                }
-                            }
-                            Ok(_) => {}
-                            Err(e) => tracing::warn!(path = %path.display(), "unreadable snapshot in store: {e}"),
+                        if let Some(bytes) = read_scheduled(&path)
+                            && let Err(e) = query.reply(ke, bytes).wait()
+                        {
+                            tracing::warn!(key = %k, "store reply failed: {e}");
                         }
                     }
                 }
@@ -418,6 +413,32 @@ pub fn watch_link(
     })
 }
 
+/// The bytes of the stored snapshot at `path` if it is a scheduled one (only those are
+/// served and re-sent); an unreadable file is logged and skipped.
+fn read_scheduled(path: &Path) -> Option<Vec<u8>> {
+    let bytes = std::fs::read(path).ok()?;
+    match codec::decode::<PolicySnapshot>(&bytes) {
+        Ok(s) => s.scheduled.then_some(bytes),
+        Err(e) => {
+            tracing::warn!(path = %path.display(), "unreadable snapshot in store: {e}");
+            None
+        }
+    }
+}
+
+/// A flag set whenever `session`'s router link comes back after a loss (the caller clears
+/// it when it has asked again for what it missed), and the watch that sets it.
+pub fn watch_regained(session: &zenoh::Session) -> Result<(LinkWatch, Arc<AtomicBool>)> {
+    let regained = Arc::new(AtomicBool::new(false));
+    let flag = regained.clone();
+    let watch = watch_link(session, move |ev| {
+        if matches!(ev, LinkEvent::Regained { .. }) {
+            flag.store(true, Ordering::SeqCst);
+        }
+    })?;
+    Ok((watch, regained))
+}
+
 /// `(step, path)` of every `step-N.snap` in `dir`, by step.
 pub fn stored_snapshots(dir: &Path) -> Vec<(u64, PathBuf)> {
     let mut out: Vec<(u64, PathBuf)> = std::fs::read_dir(dir)
@@ -477,6 +498,38 @@ pub fn fetch_snapshots_matching(
     out.sort_by(|a, b| (&a.run_id, a.step).cmp(&(&b.run_id, b.step)));
     out.dedup_by(|a, b| a.run_id == b.run_id && a.step == b.step);
     Ok(out)
+}
+
+/// What the other nodes hold about runs: every evaluation result (answered by evaluators and
+/// recorders) and the learners' latest metrics, decoded and checked against their keys, each
+/// with its payload. Answers that do not decode are left out.
+#[derive(Debug, Default)]
+pub struct History {
+    pub metrics: Vec<(TrainingMetrics, Vec<u8>)>,
+    pub results: Vec<(mcp_proto::msg::EvalResult, Vec<u8>)>,
+}
+
+/// Asks for the [`History`] of one run (`None`: of every run), waiting `wait` for answers;
+/// what nodes that start late or come back after losing the router use to catch up.
+pub fn ask_history(
+    session: &zenoh::Session,
+    run: Option<&Id>,
+    wait: std::time::Duration,
+) -> History {
+    let mut h = History::default();
+    for (key, bytes) in query_others(session, &keys::metrics(run), wait).unwrap_or_default() {
+        if let Ok(m) = samples::metrics(&key, &bytes) {
+            h.metrics.push((m, bytes));
+        }
+    }
+    for (key, bytes) in
+        query_others(session, &keys::eval_result(run, None), wait).unwrap_or_default()
+    {
+        if let Ok(r) = samples::eval_result(&key, &bytes) {
+            h.results.push((r, bytes));
+        }
+    }
+    h
 }
 
 /// Put `payload` on `key`, blocking rather than dropping it under congestion (results,

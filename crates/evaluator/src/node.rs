@@ -461,12 +461,7 @@ impl Control<'_> {
                     started_unix_ms,
                     ..o.result(&key.0, self.cfg.protocol, self.ledger.me(), self.cfg.seed)
                 };
-                let bytes = codec::encode_json(&r)?;
-                put_reliable(
-                    self.session,
-                    &keys::eval_result(Some(&key.0), Some(key.1)),
-                    bytes,
-                )?;
+                self.publish_result(&r)?;
                 println!("{} {}", key.0, o.summary_line());
                 self.ledger.on_result(r);
                 self.summary.evaluated.push(key);
@@ -478,6 +473,17 @@ impl Control<'_> {
                 self.publish_claim(&c);
             }
         }
+        Ok(())
+    }
+
+    /// Puts a result on its key (JSON).
+    fn publish_result(&self, r: &EvalResult) -> Result<()> {
+        let bytes = codec::encode_json(r)?;
+        put_reliable(
+            self.session,
+            &keys::eval_result(Some(&r.run_id), Some(r.step)),
+            bytes,
+        )?;
         Ok(())
     }
 
@@ -519,17 +525,8 @@ impl Control<'_> {
                     .cloned()
                     .collect();
                 for r in &mine {
-                    match codec::encode_json(r) {
-                        Ok(b) => {
-                            if let Err(e) = put_reliable(
-                                self.session,
-                                &keys::eval_result(Some(&r.run_id), Some(r.step)),
-                                b,
-                            ) {
-                                tracing::warn!("re-publishing a result: {e}");
-                            }
-                        }
-                        Err(e) => tracing::warn!("encoding a result: {e}"),
+                    if let Err(e) = self.publish_result(r) {
+                        tracing::warn!("re-publishing a result: {e}");
                     }
                 }
                 tracing::warn!(

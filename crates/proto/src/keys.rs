@@ -166,14 +166,19 @@ pub fn eval_claim(run: Option<&Id>, step: Option<u64>) -> String {
     )
 }
 
-/// Where workers ask the coordinator of a sweep for a lease.
-pub fn lease_request(sweep: &Id) -> String {
-    format!("{}/sweep/{sweep}/lease-request", root())
+/// Where workers ask the coordinator of a sweep for a lease (`None`: of every sweep).
+pub fn lease_request(sweep: Option<&Id>) -> String {
+    format!("{}/sweep/{}/lease-request", root(), id_part(sweep))
 }
 
-/// Where a worker reports a trial's outcome (`None`: every trial of the sweep).
-pub fn trial_result(sweep: &Id, trial: Option<&Id>) -> String {
-    format!("{}/sweep/{sweep}/trial/{}/result", root(), id_part(trial))
+/// Where a worker reports a trial's outcome; `None` matches every sweep or trial.
+pub fn trial_result(sweep: Option<&Id>, trial: Option<&Id>) -> String {
+    format!(
+        "{}/sweep/{}/trial/{}/result",
+        root(),
+        id_part(sweep),
+        id_part(trial)
+    )
 }
 
 /// Live progress of a sweep (`None`: of every sweep).
@@ -211,11 +216,6 @@ pub struct Grants {
     pub watch: Vec<String>,
 }
 
-/// A key expression under the root, with `*` for every id.
-fn any(path: &str) -> String {
-    format!("{}/{path}", root())
-}
-
 /// The grants of `role` (see the key table above for who publishes what):
 /// - a learner publishes its snapshots and metrics and answers for them (its store);
 /// - an evaluator reads snapshots, claims and results, and publishes and answers claims,
@@ -234,8 +234,8 @@ pub fn grants(role: NodeRole) -> Grants {
         eval_claim(None, None),
     );
     let (lease, trial, progress, beat) = (
-        any("sweep/*/lease-request"),
-        any("sweep/*/trial/*/result"),
+        lease_request(None),
+        trial_result(None, None),
         sweep_progress(None),
         heartbeat(None),
     );

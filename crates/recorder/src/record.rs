@@ -255,27 +255,17 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
     // Results published while the recorder was down (or while its router link was), still
     // held by the evaluators, and the learners' latest metrics: asked for on a thread, so the
     // loop below answers queries (from the runs loaded first) at once.
-    let catch_up = {
-        let (session, tx) = (session.clone(), tx.clone());
-        let (eval_key, metrics_key) = (eval_key.clone(), metrics_key.clone());
-        move || {
-            let (session, tx) = (session.clone(), tx.clone());
-            let (eval_key, metrics_key) = (eval_key.clone(), metrics_key.clone());
-            std::thread::spawn(move || {
-                let wait = Duration::from_secs(2);
-                for (key, decode) in [
-                    (&metrics_key, metrics_event as fn(&str, Vec<u8>) -> _),
-                    (&eval_key, eval_event),
-                ] {
-                    for (k, bytes) in mcp_bus::query_others(&session, key, wait).unwrap_or_default()
-                    {
-                        if let Ok(ev) = decode(&k, bytes) {
-                            let _ = tx.send(ev);
-                        }
-                    }
-                }
-            })
-        }
+    let catch_up = || {
+        let (session, tx, run) = (session.clone(), tx.clone(), cfg.run.clone());
+        std::thread::spawn(move || {
+            let h = mcp_bus::ask_history(&session, run.as_ref(), Duration::from_secs(2));
+            for (m, bytes) in h.metrics {
+                let _ = tx.send(Event::Metrics(m, bytes));
+            }
+            for (r, bytes) in h.results {
+                let _ = tx.send(Event::Eval(r, bytes));
+            }
+        })
     };
     let mut catch_ups = vec![catch_up()];
     let _link = {

@@ -228,30 +228,17 @@ pub fn watch(cfg: &WatchConfig, stop: Arc<AtomicBool>, out: &mut dyn Write) -> R
     // History: results already published (answered by the recorder and the evaluators) and
     // the learners' latest metrics (answered by the learners).
     let ask_history = |tx: &mpsc::Sender<Event>| {
-        let wait = Duration::from_secs(2);
-        for (key, bytes) in mcp_bus::query_others(&session, &eval_key, wait).unwrap_or_default() {
-            if let Ok(r) = decode_eval(&key, &bytes) {
-                let _ = tx.send(Event::Eval(r, bytes));
-            }
+        let h = mcp_bus::ask_history(&session, cfg.run.as_ref(), Duration::from_secs(2));
+        for (r, bytes) in h.results {
+            let _ = tx.send(Event::Eval(r, bytes));
         }
-        for (key, bytes) in mcp_bus::query_others(&session, &metrics_key, wait).unwrap_or_default()
-        {
-            if let Ok(m) = decode_metrics(&key, &bytes) {
-                let _ = tx.send(Event::Metrics(m, bytes));
-            }
+        for (m, bytes) in h.metrics {
+            let _ = tx.send(Event::Metrics(m, bytes));
         }
     };
     ask_history(&tx);
     // After the router link comes back, ask again: what was published meanwhile is lost.
-    let regained = Arc::new(AtomicBool::new(false));
-    let _link = {
-        let regained = regained.clone();
-        mcp_bus::watch_link(&session, move |ev| {
-            if matches!(ev, mcp_bus::LinkEvent::Regained { .. }) {
-                regained.store(true, Ordering::SeqCst);
-            }
-        })?
-    };
+    let (_link, regained) = mcp_bus::watch_regained(&session)?;
     let mut last_history = Instant::now();
 
     let tty = !cfg.json && std::io::stdout().is_terminal();

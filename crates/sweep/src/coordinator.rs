@@ -107,8 +107,8 @@ fn serve(
     };
     let sweep = state.sweep.clone();
     let (tx, rx) = mpsc::channel::<Ev>();
-    let lease_key = keys::lease_request(&sweep);
-    let result_key = keys::trial_result(&sweep, None);
+    let lease_key = keys::lease_request(Some(&sweep));
+    let result_key = keys::trial_result(Some(&sweep), None);
     let mut queryables = Vec::new();
     for (key, is_lease) in [(&lease_key, true), (&result_key, false)] {
         let tx = tx.clone();

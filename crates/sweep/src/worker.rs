@@ -87,7 +87,7 @@ fn slot_loop(
     stop: &AtomicBool,
     finished: &Mutex<usize>,
 ) {
-    let key = keys::lease_request(&cfg.sweep);
+    let key = keys::lease_request(Some(&cfg.sweep));
     while !stop.load(Ordering::SeqCst) {
         let req = LeaseRequest {
             sweep_id: cfg.sweep.clone(),
@@ -150,7 +150,7 @@ fn report(
         outcome,
     };
     let Ok(bytes) = codec::encode(&r) else { return };
-    let key = keys::trial_result(&cfg.sweep, Some(&r.trial_id));
+    let key = keys::trial_result(Some(&cfg.sweep), Some(&r.trial_id));
     loop {
         match ask::<ResultAck>(session, &key, bytes.clone()) {
             Some(Ok(ResultAck::Recorded)) => {
@@ -312,17 +312,9 @@ fn run_trial(
         }
     };
     // What the run published while the router link was down is asked for once it is back.
-    let regained = Arc::new(AtomicBool::new(false));
-    let _link = {
-        let regained = regained.clone();
-        match mcp_bus::watch_link(session, move |ev| {
-            if matches!(ev, mcp_bus::LinkEvent::Regained { .. }) {
-                regained.store(true, Ordering::SeqCst);
-            }
-        }) {
-            Ok(l) => l,
-            Err(e) => return failed(format!("watching the router link: {e}")),
-        }
+    let (_link, regained) = match mcp_bus::watch_regained(session) {
+        Ok(w) => w,
+        Err(e) => return failed(format!("watching the router link: {e}")),
     };
     let mut cmd = Command::new(&cfg.mcp_bin);
     cmd.args([
@@ -409,7 +401,7 @@ fn run_trial(
                     renew: Some(lease_id.clone()),
                 };
                 let Ok(b) = codec::encode(&req) else { return };
-                match ask::<LeaseReply>(&session, &keys::lease_request(&sweep), b) {
+                match ask::<LeaseReply>(&session, &keys::lease_request(Some(&sweep)), b) {
                     Some(Ok(LeaseReply::Renewed { .. })) | None => {} // None: coordinator down, keep going
                     Some(Ok(LeaseReply::Rejected { reason })) => {
                         tracing::warn!("lease {lease_id} lost: {reason}");
@@ -478,22 +470,13 @@ fn run_trial(
 /// Asks the learner for the run's latest metrics and the evaluators and the recorder for its
 /// results (those published before this worker subscribed, or while its link was down).
 fn ask_run(session: &zenoh::Session, run: &Id, view: &Mutex<RunView>) {
-    let wait = Duration::from_secs(2);
-    for (k, b) in
-        mcp_bus::query_others(session, &keys::metrics(Some(run)), wait).unwrap_or_default()
-    {
-        if let Ok(m) = mcp_bus::samples::metrics(&k, &b) {
-            view.lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .set_metrics(m);
-        }
+    let h = mcp_bus::ask_history(session, Some(run), Duration::from_secs(2));
+    let mut v = view.lock().unwrap_or_else(|p| p.into_inner());
+    for (m, _) in h.metrics {
+        v.set_metrics(m);
     }
-    for (k, b) in mcp_bus::query_others(session, &keys::eval_result(Some(run), None), wait)
-        .unwrap_or_default()
-    {
-        if let Ok(r) = mcp_bus::samples::eval_result(&k, &b) {
-            view.lock().unwrap_or_else(|p| p.into_inner()).add_eval(r);
-        }
+    for (r, _) in h.results {
+        v.add_eval(r);
     }
 }
 

@@ -32,7 +32,7 @@ fn main() {
         },
     };
     let session = mcp_bus::open_client(&a[0]).unwrap();
-    let key = keys::trial_result(&r.sweep_id, Some(&r.trial_id));
+    let key = keys::trial_result(Some(&r.sweep_id), Some(&r.trial_id));
     let t0 = Instant::now();
     // The coordinator may not be known to the router yet: ask until it answers.
     while t0.elapsed() < Duration::from_secs(30) {
