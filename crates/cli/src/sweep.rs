@@ -2,6 +2,7 @@
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use mcp_proto::msg::ParamValue;
 use mcp_recorder::plot::{Band, lines_with_bands};
 use mcp_sweep::coordinator::{self, CoordinatorConfig};
 use mcp_sweep::report;
@@ -97,6 +98,11 @@ enum SweepCommand {
         /// The parts' sweep directories (each holds journal.jsonl and spec.toml).
         #[arg(required = true)]
         parts: Vec<PathBuf>,
+        /// Accept parts whose spec files differ (a budget changed between parts, say). The
+        /// whole keeps the last part's spec; every differing line is printed and written to
+        /// `<out>/spec-differences.txt`, and each trial keeps the params it ran with.
+        #[arg(long)]
+        allow_spec_differences: bool,
     },
     /// Validate a sweep file and print the trials it expands to (nothing runs).
     Plan {
@@ -171,7 +177,11 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
             command,
             merge,
         ),
-        SweepCommand::Combine { out, parts } => combine(&out, &parts),
+        SweepCommand::Combine {
+            out,
+            parts,
+            allow_spec_differences,
+        } => combine(&out, &parts, allow_spec_differences),
         SweepCommand::Plan { spec, only, json } => {
             let mut s = SweepSpec::load(&spec)?;
             s.retain_filters(&only)?;
@@ -204,13 +214,14 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
     }
 }
 
-fn combine(out: &Path, parts: &[PathBuf]) -> Result<()> {
+fn combine(out: &Path, parts: &[PathBuf], allow_spec_differences: bool) -> Result<()> {
     let journal = out.join("journal.jsonl");
     if journal.exists() {
         anyhow::bail!("{} exists: combine into a new directory", journal.display());
     }
     let mut events = Vec::new();
     let mut spec: Option<(PathBuf, String)> = None;
+    let mut differences = String::new();
     for p in parts {
         events.push(Journal::events(&p.join("journal.jsonl"))?);
         let path = p.join("spec.toml");
@@ -218,13 +229,26 @@ fn combine(out: &Path, parts: &[PathBuf]) -> Result<()> {
             .with_context(|| format!("reading {}", path.display()))?;
         match &spec {
             None => spec = Some((path, text)),
-            Some((first, t)) if *t != text => anyhow::bail!(
-                "{} and {} differ: parts of one sweep share its spec",
-                first.display(),
-                path.display()
-            ),
+            Some((first, t)) if *t != text => {
+                if !allow_spec_differences {
+                    anyhow::bail!(
+                        "{} and {} differ: parts of one sweep share its spec \
+                         (--allow-spec-differences combines them anyway, listing the lines)",
+                        first.display(),
+                        path.display()
+                    );
+                }
+                differences.push_str(&spec_differences(first, t, &path, &text));
+                spec = Some((path, text));
+            }
             Some(_) => {}
         }
+    }
+    if !differences.is_empty() {
+        eprint!("the parts' specs differ; the whole keeps the last one:\n{differences}");
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        std::fs::write(out.join("spec-differences.txt"), &differences)
+            .context("writing spec-differences.txt")?;
     }
     let all = mcp_sweep::state::combine(&events).map_err(|e| anyhow::anyhow!("combining: {e}"))?;
     let (created, rest) = all.split_first().context("no events")?;
@@ -247,6 +271,43 @@ fn combine(out: &Path, parts: &[PathBuf]) -> Result<()> {
         p.pending + p.leased
     );
     Ok(())
+}
+
+/// The gradient-step budget of one family of trials (MCP and its variants, or the baselines)
+/// as their params give it: one number when they agree, the distinct values when they do
+/// not, `null` when no trial of the family is in the sweep or none sets `key`.
+fn budget(state: &mcp_sweep::state::SweepState, mcp_family: bool, key: &str) -> serde_json::Value {
+    let mut seen: Vec<serde_json::Value> = Vec::new();
+    for t in state.trials.values() {
+        let p = &t.spec.params;
+        let is_mcp = matches!(p.get("algorithm"), Some(ParamValue::Str(a)) if a.starts_with("mcp"))
+            || !p.contains_key("algorithm");
+        if is_mcp != mcp_family {
+            continue;
+        }
+        if let Some(ParamValue::Int(n)) = p.get(key)
+            && !seen.contains(&json!(n))
+        {
+            seen.push(json!(n));
+        }
+    }
+    match seen.len() {
+        0 => serde_json::Value::Null,
+        1 => seen.remove(0),
+        _ => json!(seen),
+    }
+}
+
+/// The lines of spec `a` missing from `b` (`-`) and of `b` missing from `a` (`+`).
+fn spec_differences(pa: &Path, a: &str, pb: &Path, b: &str) -> String {
+    let mut out = format!("--- {}\n+++ {}\n", pa.display(), pb.display());
+    for l in a.lines().filter(|l| !b.lines().any(|m| m == *l)) {
+        out.push_str(&format!("- {l}\n"));
+    }
+    for l in b.lines().filter(|l| !a.lines().any(|m| m == *l)) {
+        out.push_str(&format!("+ {l}\n"));
+    }
+    out
 }
 
 #[derive(Args, Debug)]
@@ -346,8 +407,8 @@ fn report(dir: &Path, outs: Outputs<'_>, command: Option<String>, merge: bool) -
         let p = state.progress();
         j["sweep"] = json!(state.sweep.as_str());
         j["steps"] = json!({
-            "mcp": j["fixed"].get("mcp.steps").cloned(),
-            "baselines": j["fixed"].get("iql.steps").cloned(),
+            "mcp": budget(&state, true, "mcp.steps"),
+            "baselines": budget(&state, false, "iql.steps"),
         });
         j["command"] = json!(command);
         j["score"] = json!(
