@@ -39,8 +39,8 @@ pub struct TrainArgs {
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
     /// The learner: mcp (default), a Table 2 baseline (oracle, mr, ipl, pt, dppo, appo), bc (the
-    /// yardstick) or an MCP ablation of Figure 2a (mcp-no-e1, mcp-no-e2, mcp-no-relative,
-    /// mcp-value).
+    /// yardstick), an MCP ablation of Figure 2a (mcp-no-e1, mcp-no-e2, mcp-no-relative,
+    /// mcp-value) or a structured variant of §5 (mcp-knr, mcp-factored).
     #[arg(long)]
     pub algorithm: Option<String>,
     /// Shorthands for `--set seed=N` and the steps of the run's algorithm

@@ -6,10 +6,11 @@ use crate::ablations::Critic;
 use crate::config::LearnerConfig;
 use crate::data::TrainData;
 use crate::dynamics_mle::DynamicsReport;
+use crate::dynamics_model::Dynamics;
 use crate::error::{LearnerError, Result};
 use crate::io::{load_module, module_bytes, write_atomic};
 use crate::mcp::{Fitted, Mcp, Pretrained};
-use crate::nets::{DynamicsEnsemble, EnsMlp, RewardEnsemble};
+use crate::nets::{EnsMlp, RewardEnsemble};
 use crate::reward_mle::RewardReport;
 use crate::rollout::Models;
 use burn::module::Module;
@@ -218,7 +219,7 @@ pub fn load_cached(dir: &Path, cfg: &LearnerConfig, data: &TrainData) -> Result<
         && let Some(f) = open_part(&path, Part::Dynamics, cfg, data)?
     {
         let model = load_module(
-            dynamics_template(cfg, data, &inner),
+            dynamics_template(cfg, data, &inner)?,
             &f.model,
             "dynamics_hat",
         )?;
@@ -363,14 +364,11 @@ fn reward_template(cfg: &LearnerConfig, data: &TrainData, device: &Device) -> Re
     }
 }
 
-fn dynamics_template(cfg: &LearnerConfig, data: &TrainData, device: &Device) -> DynamicsEnsemble {
-    let d = &cfg.dynamics;
-    DynamicsEnsemble::new(
-        d.elites,
-        data.sa_dim(),
-        data.dyn_dim(),
-        &d.hidden,
-        d.activation,
+fn dynamics_template(cfg: &LearnerConfig, data: &TrainData, device: &Device) -> Result<Dynamics> {
+    Dynamics::template(
+        &cfg.dynamics,
+        data,
+        cfg.dynamics.elites,
         &mut crate::streams::stream(0, crate::streams::CHECKPOINT_TEMPLATE),
         device,
     )
@@ -418,7 +416,7 @@ pub fn load_pretrained(
             "reward_hat",
         )?,
         dynamics_hat: load_module(
-            dynamics_template(cfg, data, &inner),
+            dynamics_template(cfg, data, &inner)?,
             &file.dynamics_hat,
             "dynamics_hat",
         )?,

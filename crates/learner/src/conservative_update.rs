@@ -159,7 +159,10 @@ impl Mcp {
     }
 
     /// E2(P; D) = mean over a batch of dataset (s, a) of the divergence between P(·|s, a) and
-    /// P̂(·|s, a): KL(P ‖ P̂) summed over state dims, or |log P(s'|s, a) − log P̂(s'|s, a)|.
+    /// P̂(·|s, a): KL(P ‖ P̂) summed over state dims, |log P(s'|s, a) − log P̂(s'|s, a)|, or
+    /// the signed gap log P̂ − log P. Every dynamics kind gives a diagonal Gaussian, so the
+    /// factored model's E2 is the sum of its per-factor terms and KNR's KL is
+    /// ‖(W − Ŵ)φ‖²/2ζ² per dim.
     fn dynamics_deviation_e2(&mut self) -> Tensor<1> {
         let m = &self.cfg.mcp;
         let (d, a, b) = (self.data.obs_dim, self.data.act_dim, m.batch);
@@ -179,7 +182,7 @@ impl Mcp {
                 .mul_scalar(0.5);
                 kl.sum_dim(2).mean()
             }
-            E2Kind::AbsLoglik => {
+            E2Kind::AbsLoglik | E2Kind::LoglikGap => {
                 let y = Tensor::<3>::from_data(
                     burn::tensor::TensorData::new(
                         self.data.gather_delta_target(&idx),
@@ -193,7 +196,13 @@ impl Mcp {
                         .mul_scalar(-0.5)
                         .sum_dim(2)
                 };
-                (ll(mu, lv) - ll(mu_hat, lv_hat)).abs().mean()
+                let gap = ll(mu_hat, lv_hat) - ll(mu, lv);
+                if m.e2 == E2Kind::LoglikGap {
+                    // E_D[log P̂ − log P] (§5.1), signed.
+                    gap.mean()
+                } else {
+                    gap.abs().mean()
+                }
             }
         }
     }

@@ -3,9 +3,12 @@
 //! A Gaussian ensemble over the standardised state change Δs, trained by NLL with learnable
 //! log-variance bounds; min(10 000, 10 %) transitions held out; early stopping after `patience`
 //! epochs without a > 1 % holdout improvement; the members with lowest holdout MSE are elites.
+//! The factored model (§5.2) trains the same way, head by head; KNR (§5.1) is one ridge
+//! regression in closed form on the same training split ([`crate::dynamics_model`]).
 
-use crate::config::DynamicsConfig;
+use crate::config::{DynamicsConfig, DynamicsKind};
 use crate::data::{TrainData, permutation};
+use crate::dynamics_model::{Dynamics, FactoredDynamics, factor_parents, knr_fit};
 use crate::error::{Result, finite};
 use crate::nets::{DynamicsEnsemble, scalar, to_vec};
 use crate::progress::Progress;
@@ -28,6 +31,9 @@ pub struct DynamicsReport {
     /// Mean holdout MSE of the elites.
     pub elite_mse: f64,
     pub seconds: f64,
+    /// The factored model's parents: the state dims each modelled dim reads.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parents: Option<Vec<Vec<usize>>>,
 }
 
 /// Train the ensemble and return **the elites only**, as a smaller ensemble.
@@ -37,7 +43,7 @@ pub fn dynamics_mle(
     rng: &mut ChaCha8Rng,
     device: &Device,
     progress: &mut dyn Progress,
-) -> Result<(DynamicsEnsemble, DynamicsReport)> {
+) -> Result<(Dynamics, DynamicsReport)> {
     let t0 = Instant::now();
     let order = permutation(data.n, rng);
     let n_hold = ((data.n as f64 * cfg.holdout_frac) as usize)
@@ -45,15 +51,50 @@ pub fn dynamics_mle(
         .min(data.n / 2);
     let (hold, train) = order.split_at(n_hold);
     let e = cfg.members;
-    let mut model = DynamicsEnsemble::new(
-        e,
-        data.sa_dim(),
-        data.dyn_dim(),
-        &cfg.hidden,
-        cfg.activation,
-        rng,
-        device,
-    );
+    let mut parents = None;
+    let mut model = match cfg.kind {
+        DynamicsKind::Ensemble => Dynamics::Ensemble(DynamicsEnsemble::new(
+            e,
+            data.sa_dim(),
+            data.dyn_dim(),
+            &cfg.hidden,
+            cfg.activation,
+            rng,
+            device,
+        )),
+        DynamicsKind::Factored => {
+            let pa = factor_parents(cfg, data)?;
+            let m = FactoredDynamics::new(
+                e,
+                &pa,
+                data,
+                &cfg.factored.hidden,
+                cfg.activation,
+                rng,
+                device,
+            );
+            parents = Some(pa);
+            Dynamics::Factored(m)
+        }
+        DynamicsKind::Knr => {
+            progress.update("dynamics", 0, 1, "KNR ridge regression");
+            let model = Dynamics::Knr(knr_fit(cfg, data, train, rng, device)?);
+            let mse = holdout_mse(&model.valid(), data, hold);
+            progress.finish("dynamics");
+            let report = DynamicsReport {
+                train_transitions: train.len(),
+                holdout_transitions: hold.len(),
+                epochs: 1,
+                elite_mse: mse[0],
+                holdout_mse: mse,
+                elites: vec![0],
+                seconds: t0.elapsed().as_secs_f64(),
+                parents: None,
+            };
+            tracing::info!(?report, "dynamics MLE (KNR, closed form) done");
+            return Ok((model, report));
+        }
+    };
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let batches = train.len() / cfg.batch.min(train.len()).max(1);
     let batch = cfg.batch.min(train.len());
@@ -138,6 +179,7 @@ pub fn dynamics_mle(
         elites: elites.clone(),
         elite_mse,
         seconds: t0.elapsed().as_secs_f64(),
+        parents,
     };
     tracing::info!(?report, "dynamics MLE done");
     Ok((model.select_members(&elites), report))
@@ -149,8 +191,8 @@ fn mean_of(v: &[f64]) -> f64 {
 
 /// Per-member holdout error of the predicted mean on `idx`, relative to the variance of each
 /// modelled dim's target (0 = perfect, 1 = no better than the mean change), averaged over dims.
-pub fn holdout_mse(model: &DynamicsEnsemble, data: &TrainData, idx: &[usize]) -> Vec<f64> {
-    let device = model.max_logvar.val().device();
+pub fn holdout_mse(model: &Dynamics, data: &TrainData, idx: &[usize]) -> Vec<f64> {
+    let device = model.device();
     let e = model.members();
     let k = data.dyn_dim();
     let inv_var: Vec<f32> = data

@@ -2,7 +2,8 @@
 //!
 //! One module per step of Algorithm 2:
 //! - [`reward_mle`] — line 2, learn r̂ from preferences (Bradley–Terry ensemble);
-//! - [`dynamics_mle`] — line 3, learn P̂ (Gaussian ensemble of Δs, elites);
+//! - [`dynamics_mle`] — line 3, learn P̂ (Gaussian ensemble of Δs, elites; or the §5
+//!   structured models of [`dynamics_model`], KNR and factored);
 //! - [`conservative_update`] — step 4(a), conservative model update of r, P;
 //! - [`policy_update`] — step 4(b), policy update with BC weight λb and a KL trust region.
 //!
@@ -29,6 +30,7 @@ pub mod data;
 pub mod device;
 pub mod dppo;
 pub mod dynamics_mle;
+pub mod dynamics_model;
 pub mod error;
 pub mod io;
 pub mod iql;

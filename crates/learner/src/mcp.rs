@@ -6,8 +6,9 @@ use crate::ablations::Critic;
 use crate::config::{LearnerConfig, Planner};
 use crate::data::TrainData;
 use crate::dynamics_mle::{DynamicsReport, dynamics_mle};
+use crate::dynamics_model::Dynamics;
 use crate::error::{LearnerError, Result};
-use crate::nets::{DynamicsEnsemble, EnsMlp, Policy, PolicyHead, RewardEnsemble};
+use crate::nets::{EnsMlp, Policy, PolicyHead, RewardEnsemble};
 use crate::optim::adam;
 use crate::progress::{Progress, Shared};
 use crate::reward_mle::{RewardReport, reward_mle, reward_table};
@@ -24,7 +25,7 @@ use std::collections::BTreeMap;
 #[derive(Debug, Clone)]
 pub struct Pretrained {
     pub reward_hat: RewardEnsemble,
-    pub dynamics_hat: DynamicsEnsemble,
+    pub dynamics_hat: Dynamics,
     pub reward_report: RewardReport,
     pub dynamics_report: DynamicsReport,
 }
@@ -43,7 +44,7 @@ pub fn pretrain(
 #[derive(Debug, Clone, Default)]
 pub struct Fitted {
     pub reward: Option<(RewardEnsemble, RewardReport)>,
-    pub dynamics: Option<(DynamicsEnsemble, DynamicsReport)>,
+    pub dynamics: Option<(Dynamics, DynamicsReport)>,
 }
 
 /// Steps 1–2, fitting only what `have` lacks.
@@ -162,9 +163,7 @@ impl Mcp {
         .train();
         let mut models = models;
         if !m.adversary_logvar_bounds {
-            let d = &mut models.dynamics;
-            d.max_logvar = d.max_logvar.clone().set_require_grad(false);
-            d.min_logvar = d.min_logvar.clone().set_require_grad(false);
+            models.dynamics = models.dynamics.fix_logvar_bounds();
         }
         let policy = Policy::new(
             data.obs_dim,
@@ -242,6 +241,11 @@ impl Mcp {
 
     pub fn pretrained(&self) -> &Pretrained {
         &self.hat
+    }
+
+    /// The trainable (r, P) of step 4(a) as they stand.
+    pub fn trained_models(&self) -> &Models {
+        &self.models
     }
 
     /// One iteration t of Algorithm 2 step 4: (a) every `model_update_period` steps, then (b).

@@ -238,16 +238,14 @@ impl DynamicsEnsemble {
         let [e, b, _] = out.dims();
         let mean = out.slice([0..e, 0..b, 0..d]);
         let raw = last.forward(h.detach()).slice([0..e, 0..b, d..2 * d]);
-        let max = self.max_logvar.val();
-        let min = self.min_logvar.val();
-        let logvar = max.clone() - activation::softplus(max - raw, 1.0);
-        let logvar = min.clone() + activation::softplus(logvar - min, 1.0);
+        let logvar =
+            crate::dynamics_model::soft_bounds(raw, self.max_logvar.val(), self.min_logvar.val());
         (mean, logvar)
     }
 
     /// The bound penalty added to the NLL: `0.01·(Σ max_logvar − Σ min_logvar)`.
     pub fn bound_penalty(&self) -> Tensor<1> {
-        (self.max_logvar.val().sum() - self.min_logvar.val().sum()).mul_scalar(0.01)
+        crate::dynamics_model::bound_penalty(&self.max_logvar, &self.min_logvar)
     }
 
     pub fn select_members(&self, keep: &[usize]) -> Self {

@@ -2,7 +2,8 @@
 //! with a random elite per row, and the ensemble-mean reward of (s, a) rows.
 
 use crate::data::{TrainData, normals, permutation};
-use crate::nets::{DynamicsEnsemble, Policy, RewardEnsemble, int_tensor, tensor2};
+use crate::dynamics_model::Dynamics;
+use crate::nets::{Policy, RewardEnsemble, int_tensor, tensor2};
 use burn::tensor::{Device, Int, Tensor};
 use rand_chacha::ChaCha8Rng;
 
@@ -10,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 #[derive(burn::module::Module, Debug)]
 pub struct Models {
     pub reward: RewardEnsemble,
-    pub dynamics: DynamicsEnsemble,
+    pub dynamics: Dynamics,
 }
 
 /// Which elite each row of a batch uses. Rows are shuffled and dealt to the E elites in equal
@@ -76,7 +77,7 @@ impl DeltaScale {
 /// s' ~ P(·|s, a) under each row's elite: reparameterised with `noise` (`[E·G, D]` standard
 /// normals), or the elite's mean when `noise` is `None`.
 pub fn model_step(
-    p: &DynamicsEnsemble,
+    p: &Dynamics,
     scale: &DeltaScale,
     s: Tensor<2>,
     a: Tensor<2>,
@@ -122,7 +123,7 @@ pub fn reward_of(r: &RewardEnsemble, s: Tensor<2>, a: Tensor<2>) -> Tensor<1> {
 pub fn rollout_return(
     policy: &Policy,
     r: &RewardEnsemble,
-    p: &DynamicsEnsemble,
+    p: &Dynamics,
     scale: &DeltaScale,
     s0: Tensor<2>,
     a0: Option<Tensor<2>>,

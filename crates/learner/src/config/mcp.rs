@@ -23,6 +23,10 @@ pub enum E2Kind {
     Kl,
     /// |log P(s'|s,a) − log P̂(s'|s,a)| at the dataset s'.
     AbsLoglik,
+    /// log P̂(s'|s,a) − log P(s'|s,a) at the dataset s', signed: the paper's §5.1 E2 for
+    /// KNR (with P̂ the MLE it is ≥ 0 in expectation up to the ridge term; for KNR's fixed ζ²
+    /// it is ‖(W − Ŵ)φ‖²/2ζ² in the data's feature covariance, plus that term).
+    LoglikGap,
 }
 
 /// How the policy update gets its gradient.

@@ -15,7 +15,7 @@ mod reward;
 
 pub use appo::AppoConfig;
 pub use dppo::DppoConfig;
-pub use dynamics::DynamicsConfig;
+pub use dynamics::{DynamicsConfig, DynamicsKind, FactoredConfig, KnrConfig};
 pub use ipl::IplConfig;
 pub use iql::IqlConfig;
 pub use mcp::{E1Pairs, E2Kind, KlDecay, McpConfig, OutputPolicy, Planner, PolicyGrad};
@@ -103,8 +103,8 @@ impl Algorithm {
     }
 }
 
-/// The names a run or a sweep may give as its algorithm: the five learners, and MCP's
-/// ablations of the paper's Figure 2a, each with the config overrides it stands for
+/// The names a run or a sweep may give as its algorithm: the learners, MCP's ablations of
+/// the paper's Figure 2a and its structured variants of §5, each with the config overrides it stands for
 /// (applied after any others, so the ablation holds).
 pub const ALGORITHM_PRESETS: &[(&str, &[&str])] = &[
     ("mcp", &["algorithm=mcp"]),
@@ -123,6 +123,20 @@ pub const ALGORITHM_PRESETS: &[(&str, &[&str])] = &[
     ("mcp-no-relative", &["algorithm=mcp", "mcp.relative=false"]),
     // … and a value-based planner (a TD critic instead of the model rollout return).
     ("mcp-value", &["algorithm=mcp", "mcp.planner=\"value\""]),
+    // §5.1: MCP-KNR, a kernelized nonlinear regulator as P, E2 the log-likelihood gap …
+    (
+        "mcp-knr",
+        &[
+            "algorithm=mcp",
+            "dynamics.kind=\"knr\"",
+            "mcp.e2=\"loglik_gap\"",
+        ],
+    ),
+    // … §5.2: MCP-Factored, one masked head per state dim.
+    (
+        "mcp-factored",
+        &["algorithm=mcp", "dynamics.kind=\"factored\""],
+    ),
 ];
 
 /// The overrides of an algorithm name ([`ALGORITHM_PRESETS`]), or an error listing the names.
