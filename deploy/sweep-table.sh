@@ -7,6 +7,7 @@
 #   deploy/sweep-table.sh fig2b    # MCP, MR against label noise on drawer-open → docs/results/fig2b.json
 #   deploy/sweep-table.sh table3-sweep-into   # λ1/λ2 on sweep-into → docs/results/table3-sweep-into.json
 #   deploy/sweep-table.sh table11  # λb on drawer-open and sweep-into → docs/results/table11.json
+#   deploy/sweep-table.sh variants # MCP, MCP-KNR, MCP-Factored, last iterate and mixture → docs/results/variants.json
 # Makes the datasets it needs (200 episodes per task, seed 0, as deploy/main.sh does; for
 # the tasks where the default behaviour mix did not separate methods, the mix the yardstick
 # chose — docs/results/yardstick.json, `mode_weights`), then
@@ -25,7 +26,7 @@
 set -euo pipefail
 source "$(dirname "$0")/env.sh"
 cd "$MCP_ROOT"
-TABLE=${1:?usage: deploy/sweep-table.sh table2|table3|table3-sweep-into|table11|fig1a|fig2a|fig2b [launch.sh options]}
+TABLE=${1:?usage: deploy/sweep-table.sh table2|table3|table3-sweep-into|table11|fig1a|fig2a|fig2b|variants [launch.sh options]}
 shift
 case $TABLE in
     table3) SPEC=deploy/sweeps/table3-drawer-open.toml; ID=table3-drawer-open; TASKS="drawer-open"
@@ -43,7 +44,9 @@ case $TABLE in
            TASKS="sweep-into"; OUT=(--sensitivity-out docs/results/table3-sweep-into.json) ;;
     table11) SPEC=deploy/sweeps/table11.toml; ID=table11; TASKS="drawer-open sweep-into"
            OUT=(--sensitivity-out docs/results/table11.json) ;;
-    *) echo "unknown table $TABLE (table2, table3, table3-sweep-into, table11, fig1a, fig2a, fig2b)" >&2
+    variants) SPEC=deploy/sweeps/variants.toml; ID=variants; TASKS="drawer-open lever-pull"
+           OUT=(--variants-out docs/results/variants.json) ;;
+    *) echo "unknown table $TABLE (table2, table3, table3-sweep-into, table11, fig1a, fig2a, fig2b, variants)" >&2
        exit 2 ;;
 esac
 "$MCP_ROOT/deploy/setup.sh"

@@ -112,6 +112,7 @@ fn publish_garbage(session: &zenoh::Session, run: &Id) {
         seed: 0,
         snapshot_unix_ms: 0,
         started_unix_ms: 0,
+        mixture: None,
     };
     let mut json: serde_json::Value = serde_json::from_slice(
         &codec::encode_json(&EvalResult {
@@ -443,6 +444,7 @@ fn python_example_prints_live_metrics() {
         seed: 0,
         snapshot_unix_ms: 1,
         started_unix_ms: 2,
+        mixture: None,
     };
     let out = {
         let (tx, rx) = std::sync::mpsc::channel();

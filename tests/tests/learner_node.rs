@@ -216,3 +216,54 @@ fn a_mistyped_task_or_another_datasets_preferences_are_refused_before_training()
     let (o, _) = train(&prefs, "drawer-open");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+fn snapshot_at(run_dir: &std::path::Path, step: u64) -> PolicySnapshot {
+    let bytes = std::fs::read(
+        run_dir
+            .join("snapshots")
+            .join(format!("step-{step:09}.snap")),
+    )
+    .unwrap();
+    mcp_proto::codec::decode::<PolicySnapshot>(&bytes).unwrap()
+}
+
+/// `mcp.output = "mixture"`: each snapshot carries the iterates at the scheduled steps so
+/// far, and a run stopped and resumed carries the same ones.
+#[test]
+fn a_mixture_run_carries_its_iterates_and_a_resumed_one_the_same() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (data, prefs) = small_dataset(dir);
+    let mixture = |run: &std::path::Path| {
+        let mut a = fast_train_args(&data, &prefs, &run.display().to_string(), 60);
+        a.extend(["--set".into(), "mcp.output=mixture".into()]);
+        a
+    };
+    let whole = dir.join("whole");
+    let a = mixture(&whole);
+    mcp_integration::run_ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let w = |s: u64| snapshot_at(&whole, s).weights;
+    assert_eq!(snapshot_at(&whole, 0).mixture, vec![w(0)]);
+    assert_eq!(snapshot_at(&whole, 20).mixture, vec![w(20)]);
+    assert_eq!(snapshot_at(&whole, 60).mixture, vec![w(20), w(40), w(60)]);
+
+    let cut = dir.join("cut");
+    let mut a = mixture(&cut);
+    a.extend(["--stop-after".into(), "30".into()]);
+    let out = mcp_integration::run_ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(out.contains("stopped after 30 steps"), "{out}");
+    let mut a = mixture(&cut);
+    a.push("--resume".into());
+    mcp_integration::run_ok(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(
+        snapshot_at(&cut, 60).mixture == snapshot_at(&whole, 60).mixture,
+        "the resumed run's mixture differs"
+    );
+
+    // A baseline has no mixture to output: refused by name.
+    let mut a = mixture(&dir.join("mr"));
+    a.extend(["--algorithm".into(), "mr".into()]);
+    let o = mcp_integration::mcp().args(&a).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("mixture"), "{err}");
+}

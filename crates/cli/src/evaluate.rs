@@ -4,9 +4,8 @@
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use mcp_evaluator::rollout::{EvalSpec, evaluate_resilient};
+use mcp_evaluator::rollout::{EvalSpec, SnapshotPolicy, evaluate_snapshot};
 use mcp_learner::device::inference_device;
-use mcp_learner::snapshot::Actor;
 use mcp_proto::keys::Id;
 use mcp_proto::msg::{EvalProtocol, PolicySnapshot};
 use mcp_sim_bridge::{BridgeConfig, EnvPool};
@@ -90,7 +89,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         if !snap.scheduled && a.run_dir.is_some() {
             continue;
         }
-        let actor = Actor::from_snapshot(&snap, &device)?;
+        let policy = SnapshotPolicy::from_snapshot(&snap, &device)?;
         if pool.is_none() {
             pool = Some(EnvPool::spawn(
                 &BridgeConfig::discover()?,
@@ -108,7 +107,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             seed: a.seed,
             step: snap.step,
         };
-        let o = evaluate_resilient(p, &actor, spec, 3, &never)?;
+        let o = evaluate_snapshot(p, &policy, spec, 3, &never)?;
         println!("{}", o.summary_line());
         if let Some(f) = out_file.as_mut() {
             let r = o.result(&snap.run_id, protocol, &local, a.seed);

@@ -80,6 +80,11 @@ enum SweepCommand {
         /// The numeric field on the x axis of --lines-out (`preferences`, `flip`).
         #[arg(long, requires = "lines_out")]
         x: Option<String>,
+        /// Also write the §5 variants' layout as JSON here (per task and algorithm — `mcp`,
+        /// `mcp_knr`, `mcp_factored`, … — the last iterate's and the mixture's mean ± std),
+        /// e.g. docs/results/variants.json.
+        #[arg(long)]
+        variants_out: Option<PathBuf>,
         /// The command that produced the sweep, recorded in those JSON files.
         #[arg(long)]
         command: Option<String>,
@@ -165,6 +170,7 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
             comparison_out,
             lines_out,
             x,
+            variants_out,
             command,
             merge,
         } => report(
@@ -173,6 +179,7 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
                 sensitivity: sensitivity_out.as_deref(),
                 comparison: comparison_out.as_deref(),
                 lines: lines_out.as_deref().zip(x.as_deref()),
+                variants: variants_out.as_deref(),
             },
             command,
             merge,
@@ -360,6 +367,7 @@ struct Outputs<'a> {
     comparison: Option<&'a Path>,
     /// (file, the field on the x axis).
     lines: Option<(&'a Path, &'a str)>,
+    variants: Option<&'a Path>,
 }
 
 fn report(dir: &Path, outs: Outputs<'_>, command: Option<String>, merge: bool) -> Result<()> {
@@ -388,6 +396,7 @@ fn report(dir: &Path, outs: Outputs<'_>, command: Option<String>, merge: bool) -
             outs.lines
                 .map_or(json!(null), |(_, x)| report::lines_json(&results, x)),
         ),
+        (outs.variants, false, report::variants_json(&results)),
     ];
     if let Some((_, x)) = outs.lines {
         for (task, series) in report::line_series(&results, x) {

@@ -354,6 +354,7 @@ mod tests {
             weights_format: "x".into(),
             weights: vec![1],
             created_unix_ms: 0,
+            mixture: Vec::new(),
         })
     }
 
@@ -374,6 +375,7 @@ mod tests {
             seed: 0,
             snapshot_unix_ms: 0,
             started_unix_ms: 0,
+            mixture: None,
         }
     }
 

@@ -13,7 +13,6 @@ use std::time::{Duration, Instant};
 
 use mcp_bus::{put_reliable, unix_ms};
 use mcp_learner::device::inference_device;
-use mcp_learner::snapshot::Actor;
 use mcp_proto::codec;
 use mcp_proto::keys::{self, Id, NodeRole};
 use mcp_proto::msg::{EvalClaim, EvalResult, Heartbeat, PolicySnapshot};
@@ -22,7 +21,7 @@ use zenoh::Wait;
 use zenoh::query::Query;
 
 use crate::ledger::{Key, Ledger, Settle};
-use crate::rollout::{EvalOutcome, EvalSpec, evaluate_resilient};
+use crate::rollout::{EvalOutcome, EvalSpec, SnapshotPolicy, evaluate_snapshot};
 use crate::{EvaluatorConfig, EvaluatorError, Result};
 
 /// What the control loop reacts to.
@@ -38,7 +37,8 @@ enum Event {
     Done {
         key: Key,
         started_unix_ms: u64,
-        outcome: std::result::Result<EvalOutcome, String>,
+        /// Boxed: an outcome (both modes and a mixture, per episode) is large.
+        outcome: Box<std::result::Result<EvalOutcome, String>>,
     },
 }
 
@@ -441,7 +441,7 @@ impl Control<'_> {
                 key,
                 started_unix_ms,
                 outcome,
-            } => self.finish(key, started_unix_ms, outcome)?,
+            } => self.finish(key, started_unix_ms, *outcome)?,
         }
         Ok(())
     }
@@ -626,7 +626,7 @@ fn evaluation_thread(
     while let Ok(job) = jobs.recv() {
         let outcome = (|| -> std::result::Result<EvalOutcome, String> {
             let snap = &job.snapshot;
-            let actor = Actor::from_snapshot(snap, &device).map_err(|e| e.to_string())?;
+            let policy = SnapshotPolicy::from_snapshot(snap, &device).map_err(|e| e.to_string())?;
             if pool.as_ref().is_none_or(|(task, _)| *task != snap.task) {
                 pool = None; // stop the old task's workers first
                 let p = EnvPool::spawn(bridge, &snap.task, cfg.workers, cfg.envs_per_worker)
@@ -642,7 +642,7 @@ fn evaluation_thread(
                 seed: cfg.seed,
                 step: snap.step,
             };
-            evaluate_resilient(p, &actor, spec, cfg.max_worker_restarts, abort)
+            evaluate_snapshot(p, &policy, spec, cfg.max_worker_restarts, abort)
                 .map_err(|e| e.to_string())
         })();
         if abort.load(Ordering::SeqCst) {
@@ -654,7 +654,7 @@ fn evaluation_thread(
         let _ = tx.send(Event::Done {
             key: job.key,
             started_unix_ms: job.started_unix_ms,
-            outcome,
+            outcome: Box::new(outcome),
         });
     }
 }

@@ -6,6 +6,11 @@
 //! `seed·1_000_003 + i`, and its stochastic play draws its action noise from a stream of its
 //! own, seeded by `(seed, step, i)`, so which environment plays it and beside which others
 //! does not change a single action.
+//!
+//! A snapshot that carries a mixture of iterates (Algorithm 1's output) is evaluated twice on
+//! the same episodes: its last iterate, and the mixture, whose episode `i` is played (both
+//! ways) by the member that a stream of its own, seeded by `(seed, step, i)`, draws uniformly
+//! — so an episode's mixture play is exactly that member's play of it.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -13,9 +18,9 @@ use std::time::Instant;
 use mcp_learner::data::normals;
 use mcp_learner::snapshot::Actor;
 use mcp_proto::keys::Id;
-use mcp_proto::msg::{EvalProtocol, EvalResult};
+use mcp_proto::msg::{EvalProtocol, EvalResult, MixtureResult, PolicySnapshot};
 use mcp_sim_bridge::EnvPool;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
@@ -67,6 +72,18 @@ pub struct EvalOutcome {
     pub wall_s: f64,
     /// Python workers restarted (and the evaluation re-run) on the way.
     pub worker_restarts: u32,
+    /// The mixture of iterates on the same episodes, when the snapshot has one.
+    pub mixture: Option<MixtureOutcome>,
+}
+
+/// A mixture of iterates evaluated: `picks[k]` episodes were played by member k.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MixtureOutcome {
+    pub picks: Vec<u32>,
+    /// Per episode, the member that played it.
+    pub members_played: Vec<usize>,
+    pub deterministic: ModeOutcome,
+    pub stochastic: ModeOutcome,
 }
 
 impl EvalOutcome {
@@ -95,6 +112,14 @@ impl EvalOutcome {
             seed,
             snapshot_unix_ms: 0,
             started_unix_ms: 0,
+            mixture: self.mixture.as_ref().map(|m| MixtureResult {
+                members: m.picks.len() as u32,
+                picks: m.picks.clone(),
+                success_rate: m.deterministic.success_rate,
+                mean_return: m.deterministic.mean_return,
+                stochastic_success_rate: m.stochastic.success_rate,
+                stochastic_mean_return: m.stochastic.mean_return,
+            }),
         }
     }
 
@@ -115,7 +140,14 @@ impl EvalOutcome {
             } else {
                 String::new()
             }
-        )
+        ) + &self.mixture.as_ref().map_or(String::new(), |m| {
+            format!(
+                "; mixture of {}: {:5.1} % / {:5.1} %",
+                m.picks.len(),
+                100.0 * m.deterministic.success_rate,
+                100.0 * m.stochastic.success_rate
+            )
+        })
     }
 }
 
@@ -145,9 +177,52 @@ pub fn noise_stream(seed: u64, step: u64, episode: u32) -> ChaCha8Rng {
     ChaCha8Rng::from_seed(key)
 }
 
+/// The mixture member that plays episode `i` of the snapshot at `step`: uniform over
+/// `members`, from a stream of the episode's own.
+pub fn mixture_pick(seed: u64, step: u64, episode: u32, members: usize) -> usize {
+    let mut key = [0u8; 32];
+    key[..8].copy_from_slice(&seed.to_le_bytes());
+    key[8..16].copy_from_slice(&step.to_le_bytes());
+    key[16..20].copy_from_slice(&episode.to_le_bytes());
+    key[24..].copy_from_slice(b"mcp-mixt");
+    ChaCha8Rng::from_seed(key).random_range(0..members)
+}
+
+/// What an evaluator plays of a snapshot: its last iterate and, when it carries one, its
+/// mixture of iterates.
+#[derive(Debug)]
+pub struct SnapshotPolicy {
+    pub last: Actor,
+    pub mixture: Vec<Actor>,
+}
+
+impl SnapshotPolicy {
+    pub fn from_snapshot(
+        snap: &PolicySnapshot,
+        device: &mcp_learner::device::Device,
+    ) -> Result<Self> {
+        let last = Actor::from_snapshot(snap, device)?;
+        let mixture = snap
+            .mixture
+            .iter()
+            .map(|w| {
+                let member = PolicySnapshot {
+                    weights: w.clone(),
+                    mixture: Vec::new(),
+                    ..snap.clone()
+                };
+                Actor::from_snapshot(&member, device)
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        Ok(Self { last, mixture })
+    }
+}
+
 /// One play of an episode in progress on an environment.
 struct Play {
     episode: u32,
+    /// The member (of the actors evaluated) that plays it.
+    member: usize,
     /// `Some`: sampled actions from this stream; `None`: the mean action.
     noise: Option<ChaCha8Rng>,
     ret: f64,
@@ -165,6 +240,21 @@ pub fn evaluate(
     spec: EvalSpec,
     abort: &AtomicBool,
 ) -> Result<EvalOutcome> {
+    evaluate_members(pool, std::slice::from_ref(actor), |_| 0, spec, abort)
+}
+
+/// [`evaluate`] with episode `i` played by `members[pick(i)]` (all members share one
+/// architecture; a step runs each member in use once, on the whole batch).
+pub fn evaluate_members(
+    pool: &mut EnvPool,
+    members: &[Actor],
+    pick: impl Fn(u32) -> usize,
+    spec: EvalSpec,
+    abort: &AtomicBool,
+) -> Result<EvalOutcome> {
+    let Some(actor) = members.first() else {
+        return Err(EvaluatorError::Mismatch("no policy to evaluate".into()));
+    };
     let EvalSpec {
         protocol,
         episodes,
@@ -216,6 +306,7 @@ pub fn evaluate(
         obs[env * d..(env + 1) * d].copy_from_slice(&o);
         playing[env] = Some(Play {
             episode,
+            member: pick(episode),
             noise: sampled.then(|| noise_stream(seed, step, episode)),
             ret: 0.0,
             len: 0,
@@ -240,7 +331,28 @@ pub fn evaluate(
                 None => row.fill(0.0),
             }
         }
-        let actions = actor.act(&obs, &eps);
+        let mut actions = Vec::new();
+        for (k, member) in members.iter().enumerate() {
+            let rows: Vec<usize> = active
+                .iter()
+                .copied()
+                .filter(|&e| playing[e].as_ref().is_some_and(|p| p.member == k))
+                .collect();
+            if rows.is_empty() {
+                continue;
+            }
+            let acted = member.act(&obs, &eps);
+            if actions.is_empty() {
+                actions = acted;
+            } else {
+                for e in rows {
+                    actions[e * a..(e + 1) * a].copy_from_slice(&acted[e * a..(e + 1) * a]);
+                }
+            }
+        }
+        if actions.is_empty() {
+            actions = vec![0.0; n * a];
+        }
         debug_assert_eq!(actions.len(), n * a);
         let batch = pool.step(&actions, Some(&active))?;
         for &e in &active {
@@ -280,6 +392,7 @@ pub fn evaluate(
         stochastic,
         wall_s: t0.elapsed().as_secs_f64(),
         worker_restarts: 0,
+        mixture: None,
     })
 }
 
@@ -293,9 +406,54 @@ pub fn evaluate_resilient(
     max_restarts: u32,
     abort: &AtomicBool,
 ) -> Result<EvalOutcome> {
+    resilient(pool, spec, max_restarts, |p| {
+        evaluate(p, actor, spec, abort)
+    })
+}
+
+/// A snapshot's evaluation: its last iterate, then (when it has one) its mixture of iterates
+/// on the same episodes, each resilient to worker crashes.
+pub fn evaluate_snapshot(
+    pool: &mut EnvPool,
+    policy: &SnapshotPolicy,
+    spec: EvalSpec,
+    max_restarts: u32,
+    abort: &AtomicBool,
+) -> Result<EvalOutcome> {
+    let mut out = evaluate_resilient(pool, &policy.last, spec, max_restarts, abort)?;
+    let k = policy.mixture.len();
+    if k > 0 {
+        let pick = |i: u32| mixture_pick(spec.seed, spec.step, i, k);
+        let m = resilient(pool, spec, max_restarts, |p| {
+            evaluate_members(p, &policy.mixture, pick, spec, abort)
+        })?;
+        let members_played: Vec<usize> = (0..spec.episodes).map(pick).collect();
+        let mut picks = vec![0u32; k];
+        for &j in &members_played {
+            picks[j] += 1;
+        }
+        out.wall_s += m.wall_s;
+        out.worker_restarts += m.worker_restarts;
+        out.mixture = Some(MixtureOutcome {
+            picks,
+            members_played,
+            deterministic: m.deterministic,
+            stochastic: m.stochastic,
+        });
+    }
+    Ok(out)
+}
+
+/// Run `f`, restarting crashed or hung workers and re-running it up to `max_restarts` times.
+fn resilient(
+    pool: &mut EnvPool,
+    spec: EvalSpec,
+    max_restarts: u32,
+    mut f: impl FnMut(&mut EnvPool) -> Result<EvalOutcome>,
+) -> Result<EvalOutcome> {
     let mut restarts = 0;
     loop {
-        match evaluate(pool, actor, spec, abort) {
+        match f(pool) {
             Ok(mut out) => {
                 out.worker_restarts = restarts;
                 return Ok(out);

@@ -6,7 +6,10 @@
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use mcp_evaluator::rollout::{EvalOutcome, EvalSpec, evaluate, evaluate_resilient};
+use mcp_evaluator::rollout::{
+    EvalOutcome, EvalSpec, SnapshotPolicy, evaluate, evaluate_resilient, evaluate_snapshot,
+    mixture_pick,
+};
 use mcp_learner::device::inference_device;
 use mcp_learner::nets::{Activation, Policy, PolicyHead};
 use mcp_learner::snapshot::{Actor, make_snapshot};
@@ -21,8 +24,12 @@ fn actor() -> Actor {
 }
 
 fn actor_with(head: PolicyHead) -> Actor {
+    seeded_actor(head, 5)
+}
+
+fn seeded_actor(head: PolicyHead, seed: u64) -> Actor {
     let device = inference_device();
-    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let policy = Policy::new(
         39,
         4,
@@ -195,4 +202,77 @@ fn crashed_worker_is_restarted_and_its_episodes_rerun() {
     assert_ne!(pool.worker_mut(0).pid(), Some(pid));
     // The episodes were re-run: the result is the undisturbed one.
     same_episodes(&out, &undisturbed);
+}
+
+#[test]
+fn mixture_draws_are_uniform_over_members() {
+    let (k, n) = (4usize, 20_000u32);
+    let mut picks = vec![0u32; k];
+    for i in 0..n {
+        picks[mixture_pick(3, 1000, i, k)] += 1;
+    }
+    // Binomial(20 000, 1/4): std ≈ 61; allow 5 std.
+    for (m, &c) in picks.iter().enumerate() {
+        assert!(
+            c.abs_diff(n / 4) < 310,
+            "member {m} drawn {c} times of {n}: {picks:?}"
+        );
+    }
+    // Another step draws other members for the same episodes.
+    let a: Vec<usize> = (0..64).map(|i| mixture_pick(3, 1000, i, k)).collect();
+    let b: Vec<usize> = (0..64).map(|i| mixture_pick(3, 2000, i, k)).collect();
+    assert_ne!(a, b);
+}
+
+#[test]
+fn a_mixture_plays_each_episode_exactly_as_its_drawn_member_would() {
+    let cfg = BridgeConfig::discover().unwrap();
+    let never = AtomicBool::new(false);
+    let mut pool = EnvPool::spawn(&cfg, "drawer-open", 1, 3).unwrap();
+    let members = [
+        seeded_actor(PolicyHead::TanhGaussian, 5),
+        seeded_actor(PolicyHead::TanhGaussian, 6),
+    ];
+    let s = spec(EvalProtocol::Lire, 6, 11, 40);
+    let alone: Vec<EvalOutcome> = members
+        .iter()
+        .map(|m| evaluate(&mut pool, m, s, &never).unwrap())
+        .collect();
+    assert_ne!(
+        alone[0].deterministic.episode_returns,
+        alone[1].deterministic.episode_returns
+    );
+    let policy = SnapshotPolicy {
+        last: seeded_actor(PolicyHead::TanhGaussian, 6),
+        mixture: members.into(),
+    };
+    let out = evaluate_snapshot(&mut pool, &policy, s, 0, &never).unwrap();
+    // The last iterate is evaluated as always.
+    same_episodes(&out, &alone[1]);
+    let m = out.mixture.clone().expect("the snapshot has a mixture");
+    assert_eq!(m.picks.iter().sum::<u32>(), 6);
+    assert_eq!(m.picks.len(), 2);
+    for (i, &k) in m.members_played.iter().enumerate() {
+        assert_eq!(k, mixture_pick(11, 40, i as u32, 2));
+        for (mix, own) in [
+            (&m.deterministic, &alone[k].deterministic),
+            (&m.stochastic, &alone[k].stochastic),
+        ] {
+            assert_eq!(
+                mix.episode_returns[i], own.episode_returns[i],
+                "episode {i}"
+            );
+            assert_eq!(mix.episode_lengths[i], own.episode_lengths[i]);
+        }
+    }
+    // The wire result carries both, and validates.
+    let r = out.result(
+        &Id::new("t").unwrap(),
+        EvalProtocol::Lire,
+        &Id::new("e").unwrap(),
+        11,
+    );
+    let back: mcp_proto::msg::EvalResult =
+        mcp_proto::codec::decode(&mcp_proto::codec::encode(&r).unwrap()).unwrap();
+    assert_eq!(back.mixture.unwrap().picks, m.picks);
 }

@@ -52,6 +52,7 @@ pub fn make_snapshot(
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_millis() as u64)
             .unwrap_or(0),
+        mixture: Vec::new(),
     })
 }
 

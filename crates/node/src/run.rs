@@ -6,6 +6,7 @@ use crate::error::io;
 use crate::report::{Bars, progress_bar};
 use crate::{NodeError, Result, RunSpec, pretrained, snapshot_path};
 use mcp_dataset::{Dataset, Preferences};
+use mcp_learner::config::OutputPolicy;
 use mcp_learner::data::TrainData;
 use mcp_learner::device::{Device, backend_name, training_device};
 use mcp_learner::snapshot::make_snapshot;
@@ -118,12 +119,21 @@ pub fn run(spec: &RunSpec, control: Control) -> Result<Outcome> {
         .open(&metrics_path)
         .map_err(io(&metrics_path))?;
     let every = spec.snapshot_every.max(1);
+    // Algorithm 1's mixture of iterates: π at every scheduled step after 0 so far (a resumed
+    // run reads them back from its own snapshots).
+    let mixture_on = cfg.mcp.output == OutputPolicy::Mixture;
+    let mut kept: Vec<Vec<u8>> = if mixture_on {
+        kept_iterates(dir, every, trainer.step_count(), total)?
+    } else {
+        Vec::new()
+    };
     let publish_snapshot = |trainer: &dyn Trainer,
                             bus: &mut Option<mcp_bus::Bus>,
+                            kept: &mut Vec<Vec<u8>>,
                             step: u64|
      -> Result<PolicySnapshot> {
         let scheduled = step.is_multiple_of(every) || step == total;
-        let snap = make_snapshot(
+        let mut snap = make_snapshot(
             trainer.policy(),
             &norm,
             run_id.clone(),
@@ -132,6 +142,16 @@ pub fn run(spec: &RunSpec, control: Control) -> Result<Outcome> {
             algorithm,
             task,
         )?;
+        if mixture_on {
+            if scheduled && step > 0 {
+                kept.push(snap.weights.clone());
+            }
+            snap.mixture = if kept.is_empty() {
+                vec![snap.weights.clone()]
+            } else {
+                kept.clone()
+            };
+        }
         let bytes = mcp_proto::codec::encode(&snap)?;
         let path = snapshot_path(dir, step);
         std::fs::write(&path, &bytes).map_err(io(&path))?;
@@ -141,7 +161,7 @@ pub fn run(spec: &RunSpec, control: Control) -> Result<Outcome> {
         Ok(snap)
     };
     if trainer.step_count() == 0 {
-        publish_snapshot(trainer.as_ref(), &mut bus, 0)?;
+        publish_snapshot(trainer.as_ref(), &mut bus, &mut kept, 0)?;
     }
     let bar = progress_bar(algorithm, total);
     bar.set_position(trainer.step_count());
@@ -181,7 +201,7 @@ pub fn run(spec: &RunSpec, control: Control) -> Result<Outcome> {
             }
         }
         if step.is_multiple_of(every) || step == total {
-            publish_snapshot(trainer.as_ref(), &mut bus, step)?;
+            publish_snapshot(trainer.as_ref(), &mut bus, &mut kept, step)?;
         }
         if step.is_multiple_of(spec.checkpoint_every.max(1)) || step == total {
             trainer.save_checkpoint(&ckpt)?;
@@ -313,4 +333,28 @@ fn baseline_trainer(
         }),
     )?;
     Ok(trainer)
+}
+
+/// The iterates a mixture run had kept by `step`: the weights of its scheduled snapshots at
+/// `every`, `2·every`, … ≤ `step` (and at `total` when `step` reached it), read back from the
+/// run directory.
+fn kept_iterates(dir: &Path, every: u64, step: u64, total: u64) -> Result<Vec<Vec<u8>>> {
+    let mut steps: Vec<u64> = (1..=step / every).map(|j| j * every).collect();
+    if step == total && !total.is_multiple_of(every) && total > 0 {
+        steps.push(total);
+    }
+    steps
+        .into_iter()
+        .map(|s| {
+            let path = snapshot_path(dir, s);
+            let bytes = std::fs::read(&path).map_err(|e| {
+                NodeError::Refused(format!(
+                    "resuming a mixture run needs its iterate at step {s} ({}): {e}",
+                    path.display()
+                ))
+            })?;
+            let snap: PolicySnapshot = mcp_proto::codec::decode(&bytes)?;
+            Ok(snap.weights)
+        })
+        .collect()
 }

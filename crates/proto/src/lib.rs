@@ -24,7 +24,8 @@ pub use msg::*;
 /// Version of every message layout and key expression in this crate. Bump it on any change
 /// that an older peer could misread; peers with another version reject the message.
 /// v2: policy heads in `PolicyArch`; both evaluation modes in `EvalResult`.
-pub const SCHEMA_VERSION: u16 = 2;
+/// v3: the mixture of iterates (`PolicySnapshot.mixture`, `EvalResult.mixture`).
+pub const SCHEMA_VERSION: u16 = 3;
 
 /// Errors from decoding or validating a wire message.
 #[derive(Debug, thiserror::Error, PartialEq)]

@@ -82,6 +82,11 @@ pub struct PolicySnapshot {
     pub weights_format: String,
     pub weights: Vec<u8>,
     pub created_unix_ms: u64,
+    /// Algorithm 1's output as a uniform mixture of iterates (`mcp.output = "mixture"`): the
+    /// weights of every iterate kept so far — π at each scheduled snapshot step after 0, this
+    /// one's included — in `arch` and `weights_format`. Empty when the run outputs its last
+    /// iterate.
+    pub mixture: Vec<Vec<u8>>,
 }
 
 /// Live training metrics of a run (JSON).
@@ -203,6 +208,22 @@ pub struct EvalResult {
     /// publish→evaluation latency can be read off every result.
     pub snapshot_unix_ms: u64,
     pub started_unix_ms: u64,
+    /// The snapshot's mixture of iterates on the same reset seeds, one member drawn uniformly
+    /// per episode; `None` when the snapshot carries no mixture.
+    pub mixture: Option<MixtureResult>,
+}
+
+/// A mixture of iterates evaluated: episode `i` is played (both ways) by the member a stream
+/// seeded by (seed, step, i) draws, so the draw does not depend on the evaluator's shape.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MixtureResult {
+    pub members: u32,
+    /// Episodes each member played, in member order.
+    pub picks: Vec<u32>,
+    pub success_rate: f64,
+    pub mean_return: f64,
+    pub stochastic_success_rate: f64,
+    pub stochastic_mean_return: f64,
 }
 
 /// A scalar value of a trial's configuration.
@@ -271,6 +292,9 @@ pub enum TrialOutcome {
         /// The same score with sampled actions (0 in journals written before both were kept).
         #[serde(default)]
         stochastic_score: f64,
+        /// The same score of the mixture of iterates, when the run outputs one.
+        #[serde(default)]
+        mixture_score: Option<f64>,
     },
     Failed {
         reason: String,
@@ -377,6 +401,9 @@ impl PolicySnapshot {
         self.arch.validate()?;
         self.norm.validate(self.arch.obs_dim)?;
         check(!self.weights.is_empty(), || "no weights".into())?;
+        check(self.mixture.iter().all(|w| !w.is_empty()), || {
+            "an empty mixture member".into()
+        })?;
         check(!self.task.is_empty(), || "no task".into())
     }
 }
@@ -434,6 +461,32 @@ impl EvalResult {
                 )
             })?;
         }
+        if let Some(m) = &self.mixture {
+            check(
+                m.members > 0
+                    && m.picks.len() == m.members as usize
+                    && m.picks.iter().sum::<u32>() == self.episodes,
+                || {
+                    format!(
+                        "mixture picks {:?} of {} members for {} episodes",
+                        m.picks, m.members, self.episodes
+                    )
+                },
+            )?;
+            for (name, rate, ret) in [
+                ("mixture success_rate", m.success_rate, m.mean_return),
+                (
+                    "mixture stochastic_success_rate",
+                    m.stochastic_success_rate,
+                    m.stochastic_mean_return,
+                ),
+            ] {
+                check((0.0..=1.0).contains(&rate), || {
+                    format!("{name} {rate} outside [0, 1]")
+                })?;
+                finite(name, ret)?;
+            }
+        }
         check(self.wall_s.is_finite() && self.wall_s >= 0.0, || {
             format!("wall_s {}", self.wall_s)
         })
@@ -459,9 +512,13 @@ impl TrialResult {
                 score,
                 curve,
                 stochastic_score,
+                mixture_score,
             } => {
                 finite("score", *score)?;
                 finite("stochastic_score", *stochastic_score)?;
+                if let Some(m) = mixture_score {
+                    finite("mixture_score", *m)?;
+                }
                 curve
                     .iter()
                     .try_for_each(|(_, v)| finite("curve value", *v))

@@ -34,6 +34,7 @@ fn snapshot() -> PolicySnapshot {
         weights_format: "test".into(),
         weights: (0..=255).collect(),
         created_unix_ms: 1,
+        mixture: vec![vec![1, 2, 3]],
     }
 }
 
@@ -54,6 +55,14 @@ fn eval_result() -> EvalResult {
         seed: 7,
         snapshot_unix_ms: 1_700_000_000_000,
         started_unix_ms: 1_700_000_000_250,
+        mixture: Some(MixtureResult {
+            members: 2,
+            picks: vec![1, 1],
+            success_rate: 0.5,
+            mean_return: 10.0,
+            stochastic_success_rate: 0.0,
+            stochastic_mean_return: 1.0,
+        }),
     }
 }
 
@@ -244,9 +253,13 @@ fn metrics_schedule_lists_every_scheduled_step() {
     m.snapshot_every = 0;
     assert_eq!(m.schedule(), None);
     // A metrics message from a tool that does not know the field still decodes.
-    let json = br#"{"schema":2,"kind":"training_metrics","run_id":"r","step":1,"total_steps":2,"phase":"mcp","steps_per_s":1.0,"wall_s":1.0,"values":{}}"#;
+    let json = format!(
+        r#"{{"schema":{SCHEMA_VERSION},"kind":"training_metrics","run_id":"r","step":1,"total_steps":2,"phase":"mcp","steps_per_s":1.0,"wall_s":1.0,"values":{{}}}}"#
+    );
     assert_eq!(
-        decode_json::<TrainingMetrics>(json).unwrap().snapshot_every,
+        decode_json::<TrainingMetrics>(json.as_bytes())
+            .unwrap()
+            .snapshot_every,
         0
     );
 }

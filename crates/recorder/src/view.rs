@@ -80,6 +80,19 @@ impl RunView {
         self.last_mean(k, |r| r.stochastic_success_rate)
     }
 
+    /// The same for the mixture of iterates, over the last `k` results that carry one
+    /// (`None` when none does).
+    pub fn mixture_score(&self, k: usize) -> Option<f64> {
+        let last: Vec<f64> = self
+            .evals
+            .values()
+            .rev()
+            .filter_map(|r| r.mixture.as_ref().map(|m| m.success_rate))
+            .take(k)
+            .collect();
+        (!last.is_empty()).then(|| last.iter().sum::<f64>() / last.len() as f64)
+    }
+
     fn last_mean(&self, k: usize, rate: impl Fn(&EvalResult) -> f64) -> Option<f64> {
         let last: Vec<f64> = self.evals.values().rev().take(k).map(rate).collect();
         (!last.is_empty()).then(|| last.iter().sum::<f64>() / last.len() as f64)
@@ -157,6 +170,7 @@ mod tests {
             seed: 0,
             snapshot_unix_ms: 0,
             started_unix_ms: 0,
+            mixture: None,
         }
     }
 

@@ -19,6 +19,9 @@ pub struct ConfigResult {
     pub scores: Vec<(u64, f64)>,
     /// The same trials' stochastic success, in the same order.
     pub stochastic_scores: Vec<f64>,
+    /// The mixture of iterates' success of the trials that output one (`mcp.output =
+    /// "mixture"`), in the same order.
+    pub mixture_scores: Vec<f64>,
     /// (seed, curve) of its finished trials: (step, success rate) per evaluation.
     pub curves: Vec<(u64, Vec<(u64, f64)>)>,
     pub failed: usize,
@@ -34,6 +37,11 @@ impl ConfigResult {
     /// The same for the stochastic scores.
     pub fn stochastic_mean_std(&self) -> Option<(f64, f64)> {
         mean_std(self.stochastic_scores.iter().copied())
+    }
+
+    /// The same for the mixture scores (`None` when no trial outputs a mixture).
+    pub fn mixture_mean_std(&self) -> Option<(f64, f64)> {
+        mean_std(self.mixture_scores.iter().copied())
     }
 
     /// The mean curve over seeds, at the steps every finished trial evaluated.
@@ -89,6 +97,7 @@ pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
                     params: t.spec.params.clone(),
                     scores: Vec::new(),
                     stochastic_scores: Vec::new(),
+                    mixture_scores: Vec::new(),
                     curves: Vec::new(),
                     failed: 0,
                     unfinished: 0,
@@ -102,10 +111,12 @@ pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
                 score,
                 curve,
                 stochastic_score,
+                mixture_score,
                 ..
             } => {
                 c.scores.push((t.spec.seed, *score));
                 c.stochastic_scores.push(*stochastic_score);
+                c.mixture_scores.extend(*mixture_score);
                 c.curves.push((t.spec.seed, curve.clone()));
             }
             Status::Failed { .. } => c.failed += 1,
@@ -286,6 +297,11 @@ fn scores_entry(c: &ConfigResult) -> serde_json::Map<String, serde_json::Value> 
     e.insert("stochastic_mean".into(), json!(s_mean));
     e.insert("stochastic_std".into(), json!(s_std));
     e.insert("stochastic_scores".into(), json!(c.stochastic_scores));
+    if let Some((m, s)) = c.mixture_mean_std() {
+        e.insert("mixture_mean".into(), json!(m));
+        e.insert("mixture_std".into(), json!(s));
+        e.insert("mixture_scores".into(), json!(c.mixture_scores));
+    }
     e.insert(
         "seeds".into(),
         json!(c.scores.iter().map(|s| s.0).collect::<Vec<_>>()),
@@ -530,6 +546,39 @@ pub fn lines_json(results: &[ConfigResult], x: &str) -> serde_json::Value {
         (ka.0, ka.1).cmp(&(kb.0, kb.1)).then(ka.2.total_cmp(&kb.2))
     });
     json!({ "fixed": fixed_params(results), "x": x, "entries": entries })
+}
+
+/// The §5 variants side by side: per task, per algorithm (`-` written `_`: `mcp`, `mcp_knr`,
+/// `mcp_factored`), the last iterate's score (`last`, deterministic, with `stochastic` beside
+/// it) and the mixture of iterates' (`mixture`, `null` for runs that output their last
+/// iterate), each mean ± std over seeds with the per-seed scores.
+pub fn variants_json(results: &[ConfigResult]) -> serde_json::Value {
+    let ms = |v: Option<(f64, f64)>, scores: Vec<f64>| {
+        v.map_or(
+            json!(null),
+            |(m, s)| json!({ "mean": m, "std": s, "scores": scores }),
+        )
+    };
+    let mut tasks = serde_json::Map::new();
+    for c in results {
+        let task = text(&c.params, "task");
+        let alg = text(&c.params, "algorithm").replace('-', "_");
+        let entry = json!({
+            "seeds": c.scores.iter().map(|s| s.0).collect::<Vec<_>>(),
+            "last": ms(c.mean_std(), c.scores.iter().map(|s| s.1).collect()),
+            "stochastic": ms(c.stochastic_mean_std(), c.stochastic_scores.clone()),
+            "mixture": ms(c.mixture_mean_std(), c.mixture_scores.clone()),
+            "failed": c.failed,
+            "unfinished": c.unfinished,
+        });
+        let slot = tasks
+            .entry(task)
+            .or_insert_with(|| json!({}))
+            .as_object_mut()
+            .map(|o| o.insert(alg, entry));
+        debug_assert!(slot.is_some());
+    }
+    json!({ "fixed": fixed_params(results), "tasks": tasks })
 }
 
 /// Algorithms whose result does not depend on the preference count (Oracle sees the true
@@ -786,6 +835,15 @@ task = "lever-pull"
         spec: &SweepSpec,
         outcome: impl Fn(usize) -> Option<(f64, Vec<(u64, f64)>)>,
     ) -> SweepState {
+        run_all_with(spec, outcome, |_| None)
+    }
+
+    /// [`run_all`], with trial i's mixture score `mixture(i)`.
+    fn run_all_with(
+        spec: &SweepSpec,
+        outcome: impl Fn(usize) -> Option<(f64, Vec<(u64, f64)>)>,
+        mixture: impl Fn(usize) -> Option<f64>,
+    ) -> SweepState {
         let created = Event::Created {
             sweep: spec.id.clone(),
             trials: spec.trials.iter().map(|t| t.to_spec(&spec.id)).collect(),
@@ -808,6 +866,7 @@ task = "lever-pull"
                     score,
                     curve,
                     stochastic_score: score / 2.0,
+                    mixture_score: mixture(i),
                 },
                 None => Event::Failed {
                     trial: tid.clone(),
@@ -818,6 +877,47 @@ task = "lever-pull"
             s.apply(&ev).unwrap();
         }
         s
+    }
+
+    #[test]
+    fn the_variants_layout_shows_last_iterate_and_mixture_per_task_and_algorithm() {
+        let spec = SweepSpec::parse(
+            r#"
+id = "v"
+seeds = [0, 1]
+[fixed]
+data = "d.npz"
+"mcp.output" = "mixture"
+[grid]
+algorithm = ["mcp", "mcp-knr"]
+[[coupled.task]]
+task = "lever-pull"
+"#,
+            "v.toml",
+        )
+        .unwrap();
+        let s = run_all_with(
+            &spec,
+            |i| Some((0.1 * (i + 1) as f64, vec![])),
+            |i| Some(0.05 * (i + 1) as f64),
+        );
+        let j = variants_json(&per_config(&s));
+        let knr = &j["tasks"]["lever-pull"]["mcp_knr"];
+        // Trials in spec order: mcp s0, s1, then mcp-knr s0, s1.
+        assert!(
+            (knr["last"]["mean"].as_f64().unwrap() - 0.35).abs() < 1e-12,
+            "{j}"
+        );
+        assert!(
+            (knr["mixture"]["mean"].as_f64().unwrap() - 0.175).abs() < 1e-12,
+            "{j}"
+        );
+        assert_eq!(knr["seeds"], json!([0, 1]));
+        assert!(j["tasks"]["lever-pull"]["mcp"]["mixture"].is_object());
+        // Runs without a mixture show none rather than a zero.
+        let plain = run_all(&spec, |i| Some((0.1 * i as f64, vec![])));
+        let j = variants_json(&per_config(&plain));
+        assert!(j["tasks"]["lever-pull"]["mcp"]["mixture"].is_null(), "{j}");
     }
 
     #[test]

@@ -646,16 +646,17 @@ mod shipped {
                     "table3-drawer-open" | "table3-sweep-into" => 27, // 9 (λ1, λ2) points × 3 seeds
                     // 8 tasks × (Oracle once + 6 algorithms × 2 counts) × 3 seeds
                     "table2" => 312,
-                    "fig1a" => 48,   // 2 tasks × 2 algorithms × 4 counts × 3 seeds
-                    "fig2a" => 15,   // MCP and 4 ablations × 3 seeds
-                    "fig2b" => 30,   // 2 algorithms × 5 flip probabilities × 3 seeds
-                    "table11" => 30, // 2 tasks × 5 λb × 3 seeds
+                    "fig1a" => 48,    // 2 tasks × 2 algorithms × 4 counts × 3 seeds
+                    "fig2a" => 15,    // MCP and 4 ablations × 3 seeds
+                    "fig2b" => 30,    // 2 algorithms × 5 flip probabilities × 3 seeds
+                    "table11" => 30,  // 2 tasks × 5 λb × 3 seeds
+                    "variants" => 18, // 2 tasks × MCP and its 2 §5 variants × 3 seeds
                     other => panic!("{other}: add its trial count here"),
                 };
                 assert_eq!(s.trials.len(), want, "{}", p.display());
                 n += 1;
             }
         }
-        assert_eq!(n, 7);
+        assert_eq!(n, 8);
     }
 }

@@ -60,6 +60,9 @@ pub enum Event {
         /// Journals written before stochastic success was kept read as 0.
         #[serde(default)]
         stochastic_score: f64,
+        /// The mixture of iterates' score, for runs that output one.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        mixture_score: Option<f64>,
     },
     /// Out of attempts.
     Failed {
@@ -84,6 +87,7 @@ pub enum Status {
         score: f64,
         curve: Vec<(u64, f64)>,
         stochastic_score: f64,
+        mixture_score: Option<f64>,
     },
     Failed {
         reason: String,
@@ -227,6 +231,7 @@ impl SweepState {
                 score,
                 curve,
                 stochastic_score,
+                mixture_score,
             } => {
                 let t = self.held(trial, lease_id, "result")?;
                 t.status = Status::Done {
@@ -235,6 +240,7 @@ impl SweepState {
                     score: *score,
                     curve: curve.clone(),
                     stochastic_score: *stochastic_score,
+                    mixture_score: *mixture_score,
                 };
                 Ok(())
             }
@@ -349,6 +355,7 @@ impl SweepState {
                 score,
                 curve,
                 stochastic_score,
+                mixture_score,
             } => Event::Done {
                 trial: r.trial_id.clone(),
                 lease_id: r.lease_id.clone(),
@@ -356,6 +363,7 @@ impl SweepState {
                 score: *score,
                 curve: curve.clone(),
                 stochastic_score: *stochastic_score,
+                mixture_score: *mixture_score,
             },
             TrialOutcome::Failed { reason } => self.end_attempt(
                 &r.trial_id,
@@ -721,6 +729,7 @@ mod tests {
                 score,
                 curve: vec![(0, score)],
                 stochastic_score: score / 2.0,
+                mixture_score: None,
             },
         }
     }

@@ -434,6 +434,7 @@ fn run_trial(
                 score: v.score(5).unwrap_or(0.0),
                 curve: v.curve(),
                 stochastic_score: v.stochastic_score(5).unwrap_or(0.0),
+                mixture_score: v.mixture_score(5),
             });
         }
         if v.is_done_training() {

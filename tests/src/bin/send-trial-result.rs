@@ -29,6 +29,7 @@ fn main() {
             score: 1.0,
             curve: vec![(0, 1.0)],
             stochastic_score: 1.0,
+            mixture_score: None,
         },
     };
     let session = mcp_bus::open_client(&a[0]).unwrap();

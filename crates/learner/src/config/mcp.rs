@@ -64,6 +64,10 @@ pub enum KlDecay {
 pub enum OutputPolicy {
     /// π_T (Algorithm 2 line 6).
     Last,
+    /// Algorithm 1's uniform mixture of the iterates, kept at the scheduled snapshot steps:
+    /// each snapshot carries the iterates so far and evaluators draw one per episode
+    /// (reported beside the last iterate).
+    Mixture,
 }
 
 /// Step 3 — the MCP loop: conservative model update (a) and policy update (b).

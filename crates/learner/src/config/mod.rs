@@ -248,6 +248,12 @@ impl LearnerConfig {
         self.ipl.validate()?;
         self.pt.validate()?;
         self.dppo.validate()?;
+        if self.mcp.output == OutputPolicy::Mixture && self.algorithm != Algorithm::Mcp {
+            return bad(format!(
+                "mcp.output = \"mixture\" is MCP's (Algorithm 1's output); {} outputs its last iterate",
+                self.algorithm.name()
+            ));
+        }
         self.appo.validate()
     }
 }
