@@ -226,14 +226,7 @@ fn dynamics_ensemble_recovers_a_known_linear_system() {
     cfg.max_epochs = 30;
     cfg.patience = 30;
     cfg.holdout_max = 600;
-    let (model, report) = dynamics_mle(
-        &cfg,
-        &data,
-        &mut ChaCha8Rng::seed_from_u64(4),
-        &training_device(),
-        &mut Quiet,
-    )
-    .unwrap();
+    let (model, report) = common::fit_dynamics(&cfg, &data, 4);
     assert_eq!(report.elites.len(), 5);
     assert_eq!(model.members(), 5);
     // Standardised Δs targets have unit variance: an MSE of 0.02 explains 98 % of it.

@@ -12,7 +12,6 @@ use mcp_learner::checkpoint::{load_cached, save_cached};
 use mcp_learner::config::{DynamicsKind, E2Kind};
 use mcp_learner::data::{TrainData, normals};
 use mcp_learner::device::{inference_device, training_device};
-use mcp_learner::dynamics_mle::dynamics_mle;
 use mcp_learner::dynamics_model::{
     Dynamics, KnrDynamics, KnrParts, factor_parents, ridge_solve, rows3,
 };
@@ -137,14 +136,7 @@ fn knr_fit_models_a_smooth_world_and_its_noise() {
     let data = sparse_world(300, 2);
     let mut cfg = small_config(DynamicsKind::Knr).dynamics;
     cfg.knr.features = 256;
-    let (model, report) = dynamics_mle(
-        &cfg,
-        &data,
-        &mut ChaCha8Rng::seed_from_u64(4),
-        &training_device(),
-        &mut Quiet,
-    )
-    .unwrap();
+    let (model, report) = common::fit_dynamics(&cfg, &data, 4);
     assert_eq!(model.kind(), DynamicsKind::Knr);
     assert_eq!(model.members(), 1);
     // The MSE is relative to each dim's variance, averaged over dims: dim 4 is pure noise
@@ -185,14 +177,7 @@ fn the_factored_model_finds_a_known_sparse_dependency_and_cannot_read_non_parent
 
     cfg.max_epochs = 25;
     cfg.patience = 25;
-    let (model, report) = dynamics_mle(
-        &cfg,
-        &data,
-        &mut ChaCha8Rng::seed_from_u64(5),
-        &training_device(),
-        &mut Quiet,
-    )
-    .unwrap();
+    let (model, report) = common::fit_dynamics(&cfg, &data, 5);
     assert_eq!(report.parents.as_ref(), Some(&expected));
     // The four deterministic dims are learned; dim 4 is noise (its MSE stays near 1, 0.2 of
     // the mean over dims).

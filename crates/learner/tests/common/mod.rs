@@ -71,3 +71,23 @@ pub fn preferences(
         dataset_fingerprint: None,
     }
 }
+
+/// Step 2 alone: the dynamics fit of `cfg` on `data`, drawing from a stream seeded `seed`.
+pub fn fit_dynamics(
+    cfg: &mcp_learner::config::DynamicsConfig,
+    data: &mcp_learner::data::TrainData,
+    seed: u64,
+) -> (
+    mcp_learner::dynamics_model::Dynamics,
+    mcp_learner::dynamics_mle::DynamicsReport,
+) {
+    use rand::SeedableRng;
+    mcp_learner::dynamics_mle::dynamics_mle(
+        cfg,
+        data,
+        &mut ChaCha8Rng::seed_from_u64(seed),
+        &mcp_learner::device::training_device(),
+        &mut mcp_learner::progress::Quiet,
+    )
+    .unwrap()
+}
