@@ -194,6 +194,9 @@ pub fn mixture_pick(seed: u64, step: u64, episode: u32, members: usize) -> usize
 pub struct SnapshotPolicy {
     pub last: Actor,
     pub mixture: Vec<Actor>,
+    /// The mixture is the last iterate alone (a mixture run's snapshot at step 0): its play
+    /// is the last iterate's, episode for episode, so it is copied rather than replayed.
+    pub mixture_is_last: bool,
 }
 
 impl SnapshotPolicy {
@@ -214,7 +217,12 @@ impl SnapshotPolicy {
                 Actor::from_snapshot(&member, device)
             })
             .collect::<std::result::Result<Vec<_>, _>>()?;
-        Ok(Self { last, mixture })
+        let mixture_is_last = snap.mixture.len() == 1 && snap.mixture[0] == snap.weights;
+        Ok(Self {
+            last,
+            mixture,
+            mixture_is_last,
+        })
     }
 }
 
@@ -422,7 +430,14 @@ pub fn evaluate_snapshot(
 ) -> Result<EvalOutcome> {
     let mut out = evaluate_resilient(pool, &policy.last, spec, max_restarts, abort)?;
     let k = policy.mixture.len();
-    if k > 0 {
+    if policy.mixture_is_last {
+        out.mixture = Some(MixtureOutcome {
+            picks: vec![spec.episodes],
+            members_played: vec![0; spec.episodes as usize],
+            deterministic: out.deterministic.clone(),
+            stochastic: out.stochastic.clone(),
+        });
+    } else if k > 0 {
         let pick = |i: u32| mixture_pick(spec.seed, spec.step, i, k);
         let m = resilient(pool, spec, max_restarts, |p| {
             evaluate_members(p, &policy.mixture, pick, spec, abort)

@@ -245,6 +245,7 @@ fn a_mixture_plays_each_episode_exactly_as_its_drawn_member_would() {
     let policy = SnapshotPolicy {
         last: seeded_actor(PolicyHead::TanhGaussian, 6),
         mixture: members.into(),
+        mixture_is_last: false,
     };
     let out = evaluate_snapshot(&mut pool, &policy, s, 0, &never).unwrap();
     // The last iterate is evaluated as always.
@@ -275,4 +276,28 @@ fn a_mixture_plays_each_episode_exactly_as_its_drawn_member_would() {
     let back: mcp_proto::msg::EvalResult =
         mcp_proto::codec::decode(&mcp_proto::codec::encode(&r).unwrap()).unwrap();
     assert_eq!(back.mixture.unwrap().picks, m.picks);
+
+    // A mixture that is the last iterate alone is not replayed: its result is the last
+    // iterate's, which is what a replay gives (member 0 of 1 plays every episode).
+    let alone_policy = SnapshotPolicy {
+        last: seeded_actor(PolicyHead::TanhGaussian, 6),
+        mixture: vec![seeded_actor(PolicyHead::TanhGaussian, 6)],
+        mixture_is_last: false,
+    };
+    let replayed = evaluate_snapshot(&mut pool, &alone_policy, s, 0, &never).unwrap();
+    let copied = evaluate_snapshot(
+        &mut pool,
+        &SnapshotPolicy {
+            mixture_is_last: true,
+            ..alone_policy
+        },
+        s,
+        0,
+        &never,
+    )
+    .unwrap();
+    let (r, c) = (replayed.mixture.unwrap(), copied.mixture.unwrap());
+    assert_eq!(r.deterministic, c.deterministic);
+    assert_eq!(r.stochastic, c.stochastic);
+    assert_eq!(r.picks, c.picks);
 }
