@@ -219,7 +219,7 @@ pub fn load_cached(dir: &Path, cfg: &LearnerConfig, data: &TrainData) -> Result<
         && let Some(f) = open_part(&path, Part::Dynamics, cfg, data)?
     {
         let model = load_module(
-            dynamics_template(cfg, data, &inner)?,
+            dynamics_template(cfg, data, &inner),
             &f.model,
             "dynamics_hat",
         )?;
@@ -364,7 +364,7 @@ fn reward_template(cfg: &LearnerConfig, data: &TrainData, device: &Device) -> Re
     }
 }
 
-fn dynamics_template(cfg: &LearnerConfig, data: &TrainData, device: &Device) -> Result<Dynamics> {
+fn dynamics_template(cfg: &LearnerConfig, data: &TrainData, device: &Device) -> Dynamics {
     Dynamics::template(
         &cfg.dynamics,
         data,
@@ -416,7 +416,7 @@ pub fn load_pretrained(
             "reward_hat",
         )?,
         dynamics_hat: load_module(
-            dynamics_template(cfg, data, &inner)?,
+            dynamics_template(cfg, data, &inner),
             &file.dynamics_hat,
             "dynamics_hat",
         )?,

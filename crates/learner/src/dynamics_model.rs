@@ -15,7 +15,9 @@
 use crate::config::{DynamicsConfig, DynamicsKind};
 use crate::data::{TrainData, normals};
 use crate::error::{LearnerError, Result};
-use crate::nets::{Activation, DynamicsEnsemble, EnsLinear, EnsMlp, param, tensor2, to_vec};
+use crate::nets::{
+    Activation, DynamicsEnsemble, EnsLinear, EnsMlp, param, select_rows, tensor2, to_vec,
+};
 use burn::module::{Module, Param};
 use burn::tensor::{Device, Tensor, TensorData, activation};
 use rand::Rng;
@@ -109,16 +111,17 @@ impl Dynamics {
     }
 
     /// A model of the shape `cfg` and `data` give `members` members of, with arbitrary
-    /// weights: what a checkpoint's record is loaded into.
+    /// weights: what a checkpoint's record is loaded into (the factored model's mask is one
+    /// of its records, so the template's parents do not matter).
     pub fn template(
         cfg: &DynamicsConfig,
         data: &TrainData,
         members: usize,
         rng: &mut ChaCha8Rng,
         device: &Device,
-    ) -> Result<Self> {
+    ) -> Self {
         let (i, d) = (data.sa_dim(), data.dyn_dim());
-        Ok(match cfg.kind {
+        match cfg.kind {
             DynamicsKind::Ensemble => Self::Ensemble(DynamicsEnsemble::new(
                 members,
                 i,
@@ -135,14 +138,14 @@ impl Dynamics {
             )),
             DynamicsKind::Factored => Self::Factored(FactoredDynamics::new(
                 members,
-                &factor_parents(cfg, data)?,
+                &vec![Vec::new(); d],
                 data,
                 &cfg.factored.hidden,
                 cfg.activation,
                 rng,
                 device,
             )),
-        })
+        }
     }
 }
 
@@ -266,41 +269,35 @@ impl KnrDynamics {
     }
 }
 
-/// Ŵ = argmin_W (1/n)·Σ_i ‖W φ_i − y_i‖² + λ‖W‖²_F from features `phi [n, m+1]` (constant
-/// last, not penalised) and targets `y [n, k]`: the normal equations (ΦᵀΦ/n + λI′) Ŵ = ΦᵀY/n
-/// solved by Cholesky in f64. Returns Ŵ `[m+1, k]` row-major.
-pub fn ridge_solve(phi: &[f64], y: &[f32], n: usize, k: usize, lambda: f64) -> Result<Vec<f64>> {
-    let m1 = phi.len() / n.max(1);
-    let (g, c) = normal_equations(phi, y, n, k);
+/// Ŵ = argmin_W (1/n)·Σ_i ‖W φ_i − y_i‖² + λ‖W‖²_F from chunks of rows `(φ [c, m+1],
+/// y [c, k])` (the constant column last, not penalised): ΦᵀΦ and ΦᵀY accumulated chunk by
+/// chunk (f32 matmuls, f64 sums, so memory stays O(m²) whatever the number of rows), then the
+/// normal equations (ΦᵀΦ/n + λI′) Ŵ = ΦᵀY/n solved by Cholesky in f64. Returns Ŵ `[m+1, k]`
+/// row-major.
+pub fn ridge_solve(
+    chunks: impl IntoIterator<Item = (Tensor<2>, Tensor<2>)>,
+    lambda: f64,
+) -> Result<Vec<f64>> {
+    let (mut g, mut c) = (Vec::<f64>::new(), Vec::<f64>::new());
+    let (mut n, mut m1, mut k) = (0, 0, 0);
+    for (phi, y) in chunks {
+        [n, m1, k] = [n + phi.dims()[0], phi.dims()[1], y.dims()[1]];
+        g.resize(m1 * m1, 0.0);
+        c.resize(m1 * k, 0.0);
+        let pt = phi.clone().transpose();
+        for (a, v) in g.iter_mut().zip(to_vec(pt.clone().matmul(phi))) {
+            *a += f64::from(v);
+        }
+        for (a, v) in c.iter_mut().zip(to_vec(pt.matmul(y))) {
+            *a += f64::from(v);
+        }
+    }
+    if n == 0 {
+        return Err(LearnerError::Data(
+            "KNR ridge regression: no transitions to fit".into(),
+        ));
+    }
     solve_normal(g, c, n, m1, k, lambda)
-}
-
-/// ΦᵀΦ `[m1, m1]` and ΦᵀY `[m1, k]`, unscaled.
-fn normal_equations(phi: &[f64], y: &[f32], n: usize, k: usize) -> (Vec<f64>, Vec<f64>) {
-    let m1 = phi.len() / n.max(1);
-    let mut g = vec![0f64; m1 * m1];
-    let mut c = vec![0f64; m1 * k];
-    for (row, yr) in phi.chunks(m1).zip(y.chunks(k)) {
-        for a in 0..m1 {
-            let pa = row[a];
-            if pa == 0.0 {
-                continue;
-            }
-            let ga = &mut g[a * m1..(a + 1) * m1];
-            for (gb, pb) in ga[a..].iter_mut().zip(&row[a..]) {
-                *gb += pa * pb;
-            }
-            for (cj, &yj) in c[a * k..(a + 1) * k].iter_mut().zip(yr) {
-                *cj += pa * f64::from(yj);
-            }
-        }
-    }
-    for a in 0..m1 {
-        for b in 0..a {
-            g[a * m1 + b] = g[b * m1 + a];
-        }
-    }
-    (g, c)
 }
 
 fn solve_normal(
@@ -366,9 +363,8 @@ fn solve_normal(
     Ok(c)
 }
 
-/// Step 2 for KNR: draw φ, fit Ŵ by ridge regression on the `train` transitions, set ζ² to
-/// the residual variance per dim (floored). ΦᵀΦ and ΦᵀY are accumulated over chunks of rows
-/// (f32 matmuls per chunk, f64 sums), so memory stays O(m²) whatever the dataset's size.
+/// Step 2 for KNR: draw φ, fit Ŵ by ridge regression ([`ridge_solve`]) on the `train`
+/// transitions, set ζ² to the residual variance per dim (floored).
 pub fn knr_fit(
     cfg: &DynamicsConfig,
     data: &TrainData,
@@ -395,19 +391,7 @@ pub fn knr_fit(
         let y = tensor2(data.gather_delta_target(chunk), chunk.len(), k, &inner);
         (phi, y)
     };
-    let mut g = vec![0f64; m1 * m1];
-    let mut c = vec![0f64; m1 * k];
-    for chunk in train.chunks(2048) {
-        let (phi, y) = rows(chunk);
-        let pt = phi.clone().transpose();
-        for (a, v) in g.iter_mut().zip(to_vec(pt.clone().matmul(phi))) {
-            *a += f64::from(v);
-        }
-        for (a, v) in c.iter_mut().zip(to_vec(pt.matmul(y))) {
-            *a += f64::from(v);
-        }
-    }
-    let w = solve_normal(g, c, train.len(), m1, k, knr.ridge)?;
+    let w = ridge_solve(train.chunks(2048).map(rows), knr.ridge)?;
     let w_f32: Vec<f32> = w.iter().map(|&v| v as f32).collect();
     let w_t = tensor2(w_f32.clone(), m1, k, &inner);
     // ζ²: the residual variance per dim on the fitted rows.
@@ -486,13 +470,6 @@ impl FactoredDynamics {
         self.max_logvar.val().dims()[2]
     }
 
-    /// The inputs factor `f` reads, as 0/1 per (s, a) column.
-    pub fn mask_of(&self, f: usize) -> Vec<f32> {
-        let m = self.mask.val();
-        let i = m.dims()[2];
-        to_vec(m.slice([f..f + 1, 0..1, 0..i]))
-    }
-
     pub fn forward(&self, sa: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
         let (e, f) = (self.members(), self.factors());
         let [_, b, i] = sa.dims();
@@ -517,16 +494,11 @@ impl FactoredDynamics {
         let heads: Vec<usize> = keep.iter().flat_map(|&k| k * f..(k + 1) * f).collect();
         let device = self.max_logvar.val().device();
         let idx = crate::nets::int_tensor(keep, &device);
-        let pick = |p: &Param<Tensor<3>>| {
-            let mut q = Param::from_tensor(p.val().select(0, idx.clone()).detach());
-            q.id = p.id;
-            q
-        };
         Self {
             net: self.net.select_members(&heads),
             mask: self.mask.clone(),
-            max_logvar: pick(&self.max_logvar),
-            min_logvar: pick(&self.min_logvar),
+            max_logvar: select_rows(&self.max_logvar, &idx),
+            min_logvar: select_rows(&self.min_logvar, &idx),
         }
     }
 }

@@ -73,7 +73,10 @@ impl EnsLinear {
 
 /// Members `keep` of an ensemble parameter, under the parameter's own id: a fresh id would
 /// be drawn at random and the same seed would no longer give byte-identical records.
-fn select_rows<const D: usize>(p: &Param<Tensor<D>>, keep: &Tensor<1, Int>) -> Param<Tensor<D>> {
+pub(crate) fn select_rows<const D: usize>(
+    p: &Param<Tensor<D>>,
+    keep: &Tensor<1, Int>,
+) -> Param<Tensor<D>> {
     let mut q = Param::from_tensor(p.val().select(0, keep.clone()).detach());
     q.id = p.id;
     q

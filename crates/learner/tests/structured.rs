@@ -16,7 +16,7 @@ use mcp_learner::dynamics_model::{
     Dynamics, KnrDynamics, KnrParts, factor_parents, ridge_solve, rows3,
 };
 use mcp_learner::io::module_bytes;
-use mcp_learner::nets::to_vec;
+use mcp_learner::nets::{tensor2, to_vec};
 use mcp_learner::progress::Quiet;
 use mcp_learner::snapshot::make_snapshot;
 use mcp_learner::{LearnerConfig, Mcp, pretrain};
@@ -100,9 +100,9 @@ fn knr_recovers_a_known_w_from_its_features() {
     let dev = inference_device();
     let map = KnrDynamics::from_parts(parts, &mut rng, &dev);
     let x = normals(n * i, &mut rng);
-    let phi = map.features(rows3(x, n, i, &dev)).squeeze_dim::<2>(0);
-    let phi = to_vec(Tensor::cat(vec![phi, Tensor::ones([n, 1], &dev)], 1));
-    let phi: Vec<f64> = phi.into_iter().map(f64::from).collect();
+    let phi_t = map.features(rows3(x, n, i, &dev)).squeeze_dim::<2>(0);
+    let phi_t = Tensor::cat(vec![phi_t, Tensor::ones([n, 1], &dev)], 1);
+    let phi: Vec<f64> = to_vec(phi_t.clone()).into_iter().map(f64::from).collect();
     let w_true: Vec<f64> = normals((m + 1) * k, &mut rng)
         .into_iter()
         .map(f64::from)
@@ -118,14 +118,15 @@ fn knr_recovers_a_known_w_from_its_features() {
             })
         })
         .collect();
-    let w = ridge_solve(&phi, &y, n, k, 1e-9).unwrap();
+    let y_t = tensor2(y, n, k, &dev);
+    let w = ridge_solve([(phi_t.clone(), y_t.clone())], 1e-9).unwrap();
     let err: f64 = w.iter().zip(&w_true).map(|(a, b)| (a - b).powi(2)).sum();
     let norm: f64 = w_true.iter().map(|b| b * b).sum();
     let rel = (err / norm).sqrt();
     // Tolerance: 2 % of ‖W‖_F (noise 0.01 on targets of scale ~1, 4000 rows, 65 features).
     assert!(rel < 0.02, "relative error of Ŵ = {rel}");
     // A heavy ridge shrinks Ŵ: the penalty is really there.
-    let shrunk = ridge_solve(&phi, &y, n, k, 10.0).unwrap();
+    let shrunk = ridge_solve([(phi_t, y_t)], 10.0).unwrap();
     let shrunk_norm: f64 = shrunk[..m * k].iter().map(|v| v * v).sum();
     let fit_norm: f64 = w[..m * k].iter().map(|v| v * v).sum();
     assert!(shrunk_norm < 0.1 * fit_norm, "{shrunk_norm} vs {fit_norm}");
