@@ -167,25 +167,25 @@ pub fn reset_seed(seed: u64, episode: u32) -> u64 {
         .wrapping_add(u64::from(episode))
 }
 
-/// The action-noise stream of episode `i`'s stochastic play of the snapshot at `step`.
-pub fn noise_stream(seed: u64, step: u64, episode: u32) -> ChaCha8Rng {
+/// A stream of episode `i` of the snapshot at `step`, one per `purpose` (8 bytes).
+fn episode_stream(seed: u64, step: u64, episode: u32, purpose: &[u8; 8]) -> ChaCha8Rng {
     let mut key = [0u8; 32];
     key[..8].copy_from_slice(&seed.to_le_bytes());
     key[8..16].copy_from_slice(&step.to_le_bytes());
     key[16..20].copy_from_slice(&episode.to_le_bytes());
-    key[24..].copy_from_slice(b"mcp-eval");
+    key[24..].copy_from_slice(purpose);
     ChaCha8Rng::from_seed(key)
+}
+
+/// The action-noise stream of episode `i`'s stochastic play of the snapshot at `step`.
+pub fn noise_stream(seed: u64, step: u64, episode: u32) -> ChaCha8Rng {
+    episode_stream(seed, step, episode, b"mcp-eval")
 }
 
 /// The mixture member that plays episode `i` of the snapshot at `step`: uniform over
 /// `members`, from a stream of the episode's own.
 pub fn mixture_pick(seed: u64, step: u64, episode: u32, members: usize) -> usize {
-    let mut key = [0u8; 32];
-    key[..8].copy_from_slice(&seed.to_le_bytes());
-    key[8..16].copy_from_slice(&step.to_le_bytes());
-    key[16..20].copy_from_slice(&episode.to_le_bytes());
-    key[24..].copy_from_slice(b"mcp-mixt");
-    ChaCha8Rng::from_seed(key).random_range(0..members)
+    episode_stream(seed, step, episode, b"mcp-mixt").random_range(0..members)
 }
 
 /// What an evaluator plays of a snapshot: its last iterate and, when it carries one, its
@@ -208,14 +208,7 @@ impl SnapshotPolicy {
         let mixture = snap
             .mixture
             .iter()
-            .map(|w| {
-                let member = PolicySnapshot {
-                    weights: w.clone(),
-                    mixture: Vec::new(),
-                    ..snap.clone()
-                };
-                Actor::from_snapshot(&member, device)
-            })
+            .map(|w| Actor::from_snapshot_weights(snap, w, device))
             .collect::<std::result::Result<Vec<_>, _>>()?;
         let mixture_is_last = snap.mixture.len() == 1 && snap.mixture[0] == snap.weights;
         Ok(Self {

@@ -68,6 +68,16 @@ pub struct Actor {
 
 impl Actor {
     pub fn from_snapshot(snap: &PolicySnapshot, device: &Device) -> Result<Self> {
+        Self::from_snapshot_weights(snap, &snap.weights, device)
+    }
+
+    /// The actor of `weights` in `snap`'s architecture, format and normalisation (a member
+    /// of its mixture of iterates).
+    pub fn from_snapshot_weights(
+        snap: &PolicySnapshot,
+        weights: &[u8],
+        device: &Device,
+    ) -> Result<Self> {
         if snap.weights_format != WEIGHTS_FORMAT {
             return Err(LearnerError::Snapshot(format!(
                 "weights format `{}` is not `{WEIGHTS_FORMAT}`",
@@ -95,7 +105,7 @@ impl Actor {
             &mut rng,
             device,
         );
-        let policy = load_module(template, &snap.weights, "policy weights")?;
+        let policy = load_module(template, weights, "policy weights")?;
         Ok(Self {
             policy,
             norm: snap.norm.clone(),
