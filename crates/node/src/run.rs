@@ -335,26 +335,25 @@ fn baseline_trainer(
     Ok(trainer)
 }
 
-/// The iterates a mixture run had kept by `step`: the weights of its scheduled snapshots at
-/// `every`, `2·every`, … ≤ `step` (and at `total` when `step` reached it), read back from the
-/// run directory.
+/// The iterates a mixture run had kept by `step`: π at its scheduled snapshot steps `every`,
+/// `2·every`, … ≤ `step` (and `total` once reached) — the mixture its latest such snapshot
+/// carries, read back from the run directory (none before the first).
 fn kept_iterates(dir: &Path, every: u64, step: u64, total: u64) -> Result<Vec<Vec<u8>>> {
-    let mut steps: Vec<u64> = (1..=step / every).map(|j| j * every).collect();
-    if step == total && !total.is_multiple_of(every) && total > 0 {
-        steps.push(total);
+    let latest = if step == total {
+        total
+    } else {
+        step / every * every
+    };
+    if latest == 0 {
+        return Ok(Vec::new());
     }
-    steps
-        .into_iter()
-        .map(|s| {
-            let path = snapshot_path(dir, s);
-            let bytes = std::fs::read(&path).map_err(|e| {
-                NodeError::Refused(format!(
-                    "resuming a mixture run needs its iterate at step {s} ({}): {e}",
-                    path.display()
-                ))
-            })?;
-            let snap: PolicySnapshot = mcp_proto::codec::decode(&bytes)?;
-            Ok(snap.weights)
-        })
-        .collect()
+    let path = snapshot_path(dir, latest);
+    let bytes = std::fs::read(&path).map_err(|e| {
+        NodeError::Refused(format!(
+            "resuming a mixture run needs its snapshot at step {latest} ({}): {e}",
+            path.display()
+        ))
+    })?;
+    let snap: PolicySnapshot = mcp_proto::codec::decode(&bytes)?;
+    Ok(snap.mixture)
 }

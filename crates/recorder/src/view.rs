@@ -72,29 +72,23 @@ impl RunView {
 
     /// SPEC §5: the mean deterministic success of the last `k` evaluations.
     pub fn score(&self, k: usize) -> Option<f64> {
-        self.last_mean(k, |r| r.success_rate)
+        self.last_mean(k, |r| Some(r.success_rate))
     }
 
     /// The same for the stochastic success.
     pub fn stochastic_score(&self, k: usize) -> Option<f64> {
-        self.last_mean(k, |r| r.stochastic_success_rate)
+        self.last_mean(k, |r| Some(r.stochastic_success_rate))
     }
 
     /// The same for the mixture of iterates, over the last `k` results that carry one
     /// (`None` when none does).
     pub fn mixture_score(&self, k: usize) -> Option<f64> {
-        let last: Vec<f64> = self
-            .evals
-            .values()
-            .rev()
-            .filter_map(|r| r.mixture.as_ref().map(|m| m.success_rate))
-            .take(k)
-            .collect();
-        (!last.is_empty()).then(|| last.iter().sum::<f64>() / last.len() as f64)
+        self.last_mean(k, |r| r.mixture.as_ref().map(|m| m.success_rate))
     }
 
-    fn last_mean(&self, k: usize, rate: impl Fn(&EvalResult) -> f64) -> Option<f64> {
-        let last: Vec<f64> = self.evals.values().rev().take(k).map(rate).collect();
+    /// The mean of `rate` over the last `k` results it has a value for.
+    fn last_mean(&self, k: usize, rate: impl Fn(&EvalResult) -> Option<f64>) -> Option<f64> {
+        let last: Vec<f64> = self.evals.values().rev().filter_map(rate).take(k).collect();
         (!last.is_empty()).then(|| last.iter().sum::<f64>() / last.len() as f64)
     }
 

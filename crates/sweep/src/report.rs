@@ -571,12 +571,13 @@ pub fn variants_json(results: &[ConfigResult]) -> serde_json::Value {
             "failed": c.failed,
             "unfinished": c.unfinished,
         });
-        let slot = tasks
+        if let Some(algorithms) = tasks
             .entry(task)
             .or_insert_with(|| json!({}))
             .as_object_mut()
-            .map(|o| o.insert(alg, entry));
-        debug_assert!(slot.is_some());
+        {
+            algorithms.insert(alg, entry);
+        }
     }
     json!({ "fixed": fixed_params(results), "tasks": tasks })
 }
