@@ -8,9 +8,9 @@
 
 use crate::config::{DynamicsConfig, DynamicsKind};
 use crate::data::{TrainData, permutation};
-use crate::dynamics_model::{Dynamics, FactoredDynamics, factor_parents, knr_fit};
+use crate::dynamics_model::{Dynamics, factor_parents, knr_fit};
 use crate::error::{Result, finite};
-use crate::nets::{DynamicsEnsemble, scalar, to_vec};
+use crate::nets::{scalar, to_vec};
 use crate::progress::Progress;
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
@@ -50,51 +50,23 @@ pub fn dynamics_mle(
         .min(cfg.holdout_max)
         .min(data.n / 2);
     let (hold, train) = order.split_at(n_hold);
+    if cfg.kind == DynamicsKind::Knr {
+        return knr_mle(cfg, data, (hold, train), rng, device, progress, t0);
+    }
     let e = cfg.members;
-    let mut parents = None;
-    let mut model = match cfg.kind {
-        DynamicsKind::Ensemble => Dynamics::Ensemble(DynamicsEnsemble::new(
-            e,
-            data.sa_dim(),
-            data.dyn_dim(),
-            &cfg.hidden,
-            cfg.activation,
-            rng,
-            device,
-        )),
-        DynamicsKind::Factored => {
-            let pa = factor_parents(cfg, data)?;
-            let m = FactoredDynamics::new(
-                e,
-                &pa,
-                data,
-                &cfg.factored.hidden,
-                cfg.activation,
-                rng,
-                device,
-            );
-            parents = Some(pa);
-            Dynamics::Factored(m)
-        }
-        DynamicsKind::Knr => {
-            progress.update("dynamics", 0, 1, "KNR ridge regression");
-            let model = Dynamics::Knr(knr_fit(cfg, data, train, rng, device)?);
-            let mse = holdout_mse(&model.valid(), data, hold);
-            progress.finish("dynamics");
-            let report = DynamicsReport {
-                train_transitions: train.len(),
-                holdout_transitions: hold.len(),
-                epochs: 1,
-                elite_mse: mse[0],
-                holdout_mse: mse,
-                elites: vec![0],
-                seconds: t0.elapsed().as_secs_f64(),
-                parents: None,
-            };
-            tracing::info!(?report, "dynamics MLE (KNR, closed form) done");
-            return Ok((model, report));
-        }
+    let parents = match cfg.kind {
+        DynamicsKind::Factored => Some(factor_parents(cfg, data)?),
+        _ => None,
     };
+    let none = vec![Vec::new(); data.dyn_dim()];
+    let mut model = Dynamics::new(
+        cfg,
+        data,
+        e,
+        parents.as_deref().unwrap_or(&none),
+        rng,
+        device,
+    );
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let batches = train.len() / cfg.batch.min(train.len()).max(1);
     let batch = cfg.batch.min(train.len());
@@ -183,6 +155,35 @@ pub fn dynamics_mle(
     };
     tracing::info!(?report, "dynamics MLE done");
     Ok((model.select_members(&elites), report))
+}
+
+/// Step 2 for KNR: the closed-form fit on the training split, reported like an ensemble of
+/// one (its holdout MSE on the same holdout).
+fn knr_mle(
+    cfg: &DynamicsConfig,
+    data: &TrainData,
+    (hold, train): (&[usize], &[usize]),
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+    progress: &mut dyn Progress,
+    t0: Instant,
+) -> Result<(Dynamics, DynamicsReport)> {
+    progress.update("dynamics", 0, 1, "KNR ridge regression");
+    let model = Dynamics::Knr(knr_fit(cfg, data, train, rng, device)?);
+    let mse = holdout_mse(&model.valid(), data, hold);
+    progress.finish("dynamics");
+    let report = DynamicsReport {
+        train_transitions: train.len(),
+        holdout_transitions: hold.len(),
+        epochs: 1,
+        elite_mse: mse[0],
+        holdout_mse: mse,
+        elites: vec![0],
+        seconds: t0.elapsed().as_secs_f64(),
+        parents: None,
+    };
+    tracing::info!(?report, "dynamics MLE (KNR, closed form) done");
+    Ok((model, report))
 }
 
 fn mean_of(v: &[f64]) -> f64 {

@@ -110,13 +110,14 @@ impl Dynamics {
         }
     }
 
-    /// A model of the shape `cfg` and `data` give `members` members of, with arbitrary
-    /// weights: what a checkpoint's record is loaded into (the factored model's mask is one
-    /// of its records, so the template's parents do not matter).
-    pub fn template(
+    /// An untrained model of `cfg`'s kind with `members` members, the one step 2 trains; a
+    /// factored model reads `parents` (one list of state dims per modelled dim), the others
+    /// ignore them. KNR's W, b and ζ² are zero until fitted ([`knr_fit`]) or loaded.
+    pub fn new(
         cfg: &DynamicsConfig,
         data: &TrainData,
         members: usize,
+        parents: &[Vec<usize>],
         rng: &mut ChaCha8Rng,
         device: &Device,
     ) -> Self {
@@ -138,7 +139,7 @@ impl Dynamics {
             )),
             DynamicsKind::Factored => Self::Factored(FactoredDynamics::new(
                 members,
-                &vec![Vec::new(); d],
+                parents,
                 data,
                 &cfg.factored.hidden,
                 cfg.activation,
@@ -146,6 +147,26 @@ impl Dynamics {
                 device,
             )),
         }
+    }
+
+    /// A model of the shape `cfg` and `data` give `members` members of, with arbitrary
+    /// weights: what a checkpoint's record is loaded into (the factored model's mask is one
+    /// of its records, so the template's parents do not matter).
+    pub fn template(
+        cfg: &DynamicsConfig,
+        data: &TrainData,
+        members: usize,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Self {
+        Self::new(
+            cfg,
+            data,
+            members,
+            &vec![Vec::new(); data.dyn_dim()],
+            rng,
+            device,
+        )
     }
 }
 
