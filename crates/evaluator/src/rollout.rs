@@ -351,9 +351,7 @@ pub fn evaluate_members(
                 }
             }
         }
-        if actions.is_empty() {
-            actions = vec![0.0; n * a];
-        }
+        // Some env is always playing while plays are left, so some member acted.
         debug_assert_eq!(actions.len(), n * a);
         let batch = pool.step(&actions, Some(&active))?;
         for &e in &active {
