@@ -10,37 +10,77 @@ use serde_json::Value;
 
 use crate::pyrun::run_module;
 
+/// Where a dataset's behaviour comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Source {
+    /// Meta-World's scripted experts with noise, mixed with other behaviours (Python).
+    Scripted,
+    /// SAC trained online through the sim-bridge; its replay buffer is the dataset.
+    Sac,
+}
+
 #[derive(Args, Debug)]
 pub struct GenDataArgs {
-    /// Meta-World task (v2 or v3 name), e.g. drawer-open.
+    /// Meta-World task (v2 or v3 name), e.g. drawer-open; with `--source sac` also any
+    /// gymnasium id, e.g. Ant-v5.
     #[arg(long)]
-    task: String,
+    pub(crate) task: String,
+    /// `scripted` (the default) or `sac`.
+    #[arg(long, value_enum, default_value_t = Source::Scripted)]
+    pub(crate) source: Source,
+    /// SAC: the generator config (TOML: workers, envs_per_worker, max_env_steps,
+    /// checkpoint_every, [stop], [sac]).
+    #[arg(long)]
+    pub(crate) config: Option<PathBuf>,
+    /// SAC: dotted overrides of the config, e.g. `--set sac.batch=128`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub(crate) set: Vec<String>,
+    /// SAC: stop once the last `stop.window` episodes' success rate reaches this (Meta-World;
+    /// default 0.5).
+    #[arg(long)]
+    pub(crate) target_success: Option<f64>,
+    /// SAC: stop once the last `stop.window` episodes' mean return reaches this.
+    #[arg(long)]
+    pub(crate) target_return: Option<f64>,
+    /// SAC: stop here whatever the target (default 1 000 000).
+    #[arg(long)]
+    pub(crate) max_env_steps: Option<u64>,
+    /// SAC: environments per worker process.
+    #[arg(long)]
+    pub(crate) envs_per_worker: Option<usize>,
+    /// Stop (as if killed) after this many environment steps of this process — for tests of
+    /// resuming.
+    #[arg(long, hide = true)]
+    pub(crate) kill_after: Option<u64>,
     #[arg(long, default_value_t = 200)]
-    episodes: u32,
+    pub(crate) episodes: u32,
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub(crate) seed: u64,
     /// Output .npz (a description of how it was made goes beside it as .npz.json).
     #[arg(long)]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
     /// Python worker processes.
     #[arg(long, default_value_t = 2)]
-    workers: u32,
+    pub(crate) workers: u32,
     /// Expert action-noise std at the start of the schedule.
     #[arg(long, default_value_t = 1.0)]
-    noise_max: f64,
+    pub(crate) noise_max: f64,
     /// Expert action-noise std at the end of the schedule.
     #[arg(long, default_value_t = 0.1)]
-    noise_min: f64,
+    pub(crate) noise_min: f64,
     /// Override behaviour-mode weights, e.g. `--mode-weights random=0 expert=0.5`
     /// (modes: expert, other_task, biased, stop_short, delayed, random).
     #[arg(long, num_args = 1..)]
-    mode_weights: Vec<String>,
+    pub(crate) mode_weights: Vec<String>,
     /// Steps at which stop-short episodes halt, uniform in [LO, HI) (default: 10 120).
     #[arg(long, num_args = 2, value_names = ["LO", "HI"])]
-    stop_range: Vec<u32>,
+    pub(crate) stop_range: Vec<u32>,
 }
 
 pub fn gen_data(a: GenDataArgs) -> Result<()> {
+    if a.source == Source::Sac {
+        return crate::sac_gen::gen_sac(&a);
+    }
     let mut args = vec![
         "--task".into(),
         a.task.clone(),

@@ -8,6 +8,7 @@ mod learner_bench;
 mod nodes;
 mod pyrun;
 mod results;
+mod sac_gen;
 mod summarize;
 mod sweep;
 mod train;
@@ -72,7 +73,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Generate a medium-replay-like Meta-World dataset from scripted experts.
+    /// Generate a dataset: medium-replay-like from scripted experts (Meta-World), or SAC's
+    /// replay buffer (`--source sac`, Meta-World or gymnasium/MuJoCo).
     GenData(data::GenDataArgs),
     /// Sample labelled preference pairs from a dataset with the scripted teacher.
     GenPrefs(data::GenPrefsArgs),

@@ -365,6 +365,94 @@ impl Dataset {
         Ok(self)
     }
 
+    /// Writes the `.npz` format of SPEC §4 (with `success` when the dataset has it, and
+    /// `episode_ids` from the episodes), and reads the file back through [`Dataset::load`], so a
+    /// file that this returns `Ok` for is one the loader accepts.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<Dataset, DataError> {
+        use ndarray_npy::NpzWriter;
+        let path = path.as_ref();
+        let werr = |e: &dyn fmt::Display| DataError::Write {
+            path: PathBuf::from(path),
+            detail: e.to_string(),
+        };
+        let file = std::fs::File::create(path).map_err(|source| DataError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        let mut w = NpzWriter::new(std::io::BufWriter::new(file));
+        let flags = |v: &[bool]| Array1::from(v.to_vec());
+        w.add_array("observations", &self.observations)
+            .map_err(|e| werr(&e))?;
+        w.add_array("actions", &self.actions)
+            .map_err(|e| werr(&e))?;
+        w.add_array("rewards", &self.rewards)
+            .map_err(|e| werr(&e))?;
+        w.add_array("next_observations", &self.next_observations)
+            .map_err(|e| werr(&e))?;
+        w.add_array("terminals", &flags(&self.terminals))
+            .map_err(|e| werr(&e))?;
+        w.add_array("timeouts", &flags(&self.timeouts))
+            .map_err(|e| werr(&e))?;
+        if let Some(s) = &self.success {
+            w.add_array("success", &flags(s)).map_err(|e| werr(&e))?;
+        }
+        let ids = Array1::from_iter(self.episode_of.iter().map(|&e| i64::from(e)));
+        w.add_array("episode_ids", &ids).map_err(|e| werr(&e))?;
+        w.finish().map_err(|e| werr(&e))?;
+        Dataset::load(path)
+    }
+
+    /// A dataset from its columns (row-major `[N, obs_dim]` / `[N, act_dim]`), validated as a
+    /// loaded file is: episodes from the terminal/timeout flags, continuity inside them.
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_columns(
+        path: impl AsRef<Path>,
+        obs_dim: usize,
+        act_dim: usize,
+        observations: Vec<f32>,
+        actions: Vec<f32>,
+        rewards: Vec<f32>,
+        next_observations: Vec<f32>,
+        terminals: Vec<bool>,
+        timeouts: Vec<bool>,
+        success: Option<Vec<bool>>,
+    ) -> Result<Dataset, DataError> {
+        let p = path.as_ref().to_owned();
+        let n = rewards.len();
+        let shape = |field: &str, v: &[f32], d: usize| -> Result<Array2<f32>, DataError> {
+            Array2::from_shape_vec((n, d), v.to_vec()).map_err(|e| {
+                field_err(
+                    &p,
+                    field,
+                    Problem::Invalid(format!("{e} ({} values for {n} × {d})", v.len())),
+                )
+            })
+        };
+        let ds = Dataset {
+            observations: shape("observations", &observations, obs_dim)?,
+            actions: shape("actions", &actions, act_dim)?,
+            next_observations: shape("next_observations", &next_observations, obs_dim)?,
+            rewards: Array1::from(rewards),
+            terminals,
+            timeouts,
+            success,
+            episodes: Vec::new(),
+            episode_of: Vec::new(),
+            path: p.clone(),
+        };
+        if ds.terminals.len() != n
+            || ds.timeouts.len() != n
+            || ds.success.as_ref().is_some_and(|s| s.len() != n)
+        {
+            return Err(field_err(
+                &p,
+                "terminals",
+                Problem::Invalid(format!("flag columns must have {n} entries")),
+            ));
+        }
+        ds.with_episodes(None)
+    }
+
     pub fn len(&self) -> usize {
         self.observations.nrows()
     }

@@ -16,6 +16,9 @@
 //! preference predictor and a contrastive policy objective, no reward) and [`appo`] (a policy
 //! against a model whose reward is reparameterised by its Q and V).
 //!
+//! [`sac`] is the online SAC whose replay buffer becomes a medium-replay dataset (the
+//! environments are the caller's).
+//!
 //! [`mcp::Mcp`] holds a run's state and steps it; [`checkpoint`] saves and resumes it;
 //! [`snapshot`] turns the policy into a wire snapshot and back. Algorithm code does no
 //! networking and no file I/O beyond checkpoints.
@@ -42,6 +45,7 @@ pub mod progress;
 pub mod pt;
 pub mod reward_mle;
 pub mod rollout;
+pub mod sac;
 pub mod snapshot;
 pub mod streams;
 pub mod trainer;
@@ -52,4 +56,5 @@ pub use dppo::Dppo;
 pub use error::{LearnerError, Result};
 pub use iql::{Iql, QObjective};
 pub use mcp::{Fitted, Mcp, Pretrained, pretrain, pretrain_from};
+pub use sac::{Replay, Sac};
 pub use trainer::{StepMetrics, Trainer};

@@ -35,6 +35,12 @@ pub const DPPO_LOOP: u64 = 15;
 pub const APPO_INIT: u64 = 16;
 /// APPO's loop: transition batches and preference pairs.
 pub const APPO_LOOP: u64 = 17;
+/// SAC's (the data generator's) π, Q and α initialisation.
+pub const SAC_INIT: u64 = 18;
+/// SAC's updates: batches and the noise of a' and ã.
+pub const SAC_UPDATES: u64 = 19;
+/// The SAC generator's actions: the random warm-up and π's exploration noise.
+pub const SAC_ACT: u64 = 20;
 /// Templates whose weights a checkpoint's record overwrites (seed 0).
 pub const CHECKPOINT_TEMPLATE: u64 = 98;
 /// The policy template a snapshot's weights are loaded into (seed 0).

@@ -12,6 +12,7 @@ mod iql;
 mod mcp;
 mod pt;
 mod reward;
+mod sac;
 
 pub use appo::AppoConfig;
 pub use dppo::DppoConfig;
@@ -21,6 +22,7 @@ pub use iql::IqlConfig;
 pub use mcp::{E1Pairs, E2Kind, KlDecay, McpConfig, OutputPolicy, Planner, PolicyGrad};
 pub use pt::PtConfig;
 pub use reward::RewardConfig;
+pub use sac::SacConfig;
 
 use crate::error::LearnerError;
 use serde::{Deserialize, Serialize};
@@ -215,22 +217,7 @@ impl LearnerConfig {
         toml_text: Option<&str>,
         overrides: &[String],
     ) -> Result<Self, LearnerError> {
-        let mut tree =
-            toml::Value::try_from(&self).map_err(|e| LearnerError::Config(e.to_string()))?;
-        if let Some(text) = toml_text {
-            let doc: toml::Value =
-                toml::from_str(text).map_err(|e| LearnerError::Config(e.to_string()))?;
-            merge(&mut tree, doc);
-        }
-        for o in overrides {
-            let (key, value) = o
-                .split_once('=')
-                .ok_or_else(|| LearnerError::Config(format!("override `{o}` is not key=value")))?;
-            set_path(&mut tree, key.trim(), parse_value(value.trim()))?;
-        }
-        let cfg: Self = tree
-            .try_into()
-            .map_err(|e: toml::de::Error| LearnerError::Config(e.to_string()))?;
+        let cfg = layered(&self, toml_text, overrides)?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -258,6 +245,49 @@ impl LearnerConfig {
     }
 }
 
+/// `base` with a TOML document's fields and then dotted `key=value` overrides laid over it
+/// (unknown keys are refused, naming the known ones). Any serde config struct layers this way;
+/// validating the result is the caller's.
+pub fn layered<T: Serialize + serde::de::DeserializeOwned>(
+    base: &T,
+    toml_text: Option<&str>,
+    overrides: &[String],
+) -> Result<T, LearnerError> {
+    let mut tree = toml::Value::try_from(base).map_err(|e| LearnerError::Config(e.to_string()))?;
+    if let Some(text) = toml_text {
+        let doc: toml::Value =
+            toml::from_str(text).map_err(|e| LearnerError::Config(e.to_string()))?;
+        merge(&mut tree, doc);
+    }
+    let mut added = Vec::new();
+    for o in overrides {
+        let (key, value) = o
+            .split_once('=')
+            .ok_or_else(|| LearnerError::Config(format!("override `{o}` is not key=value")))?;
+        if set_path(&mut tree, key.trim(), parse_value(value.trim()))? {
+            added.push(key.trim().to_string());
+        }
+    }
+    let cfg: T = tree
+        .try_into()
+        .map_err(|e: toml::de::Error| LearnerError::Config(e.to_string()))?;
+    // A key the defaults did not show (an unset optional field) is real if it survives the
+    // round trip; a misspelt one would have been dropped (or refused by the struct).
+    let back = toml::Value::try_from(&cfg).map_err(|e| LearnerError::Config(e.to_string()))?;
+    for key in added {
+        let mut node = Some(&back);
+        for part in key.split('.') {
+            node = node.and_then(|n| n.get(part));
+        }
+        if node.is_none() {
+            return Err(LearnerError::Config(format!(
+                "override `{key}`: unknown field"
+            )));
+        }
+    }
+    Ok(cfg)
+}
+
 fn merge(base: &mut toml::Value, over: toml::Value) {
     match (base, over) {
         (toml::Value::Table(b), toml::Value::Table(o)) => {
@@ -282,7 +312,8 @@ fn parse_value(text: &str) -> toml::Value {
         .unwrap_or_else(|| toml::Value::String(text.to_string()))
 }
 
-fn set_path(tree: &mut toml::Value, key: &str, value: toml::Value) -> Result<(), LearnerError> {
+/// Sets `key` in `tree`; `Ok(true)` when it was absent and had to be added.
+fn set_path(tree: &mut toml::Value, key: &str, value: toml::Value) -> Result<bool, LearnerError> {
     let mut node = tree;
     let parts: Vec<&str> = key.split('.').collect();
     for (i, part) in parts.iter().enumerate() {
@@ -292,6 +323,11 @@ fn set_path(tree: &mut toml::Value, key: &str, value: toml::Value) -> Result<(),
                 parts[..i].join(".")
             ))
         })?;
+        if !table.contains_key(*part) && i + 1 == parts.len() {
+            // Perhaps an optional field left unset (TOML has no null): [`layered`] checks it.
+            table.insert(part.to_string(), value);
+            return Ok(true);
+        }
         if !table.contains_key(*part) {
             let known: Vec<&String> = table.keys().collect();
             return Err(LearnerError::Config(format!(
@@ -307,13 +343,13 @@ fn set_path(tree: &mut toml::Value, key: &str, value: toml::Value) -> Result<(),
                 (toml::Value::Float(_), toml::Value::Integer(n)) => toml::Value::Float(n as f64),
                 (_, v) => v,
             };
-            return Ok(());
+            return Ok(false);
         }
         node = table
             .get_mut(*part)
             .ok_or_else(|| LearnerError::Config(key.to_string()))?;
     }
-    Ok(())
+    Ok(false)
 }
 
 fn bad(m: String) -> Result<(), LearnerError> {

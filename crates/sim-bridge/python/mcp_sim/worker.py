@@ -70,6 +70,7 @@ class Worker:
         self.act_dim = int(e0.act_low.shape[0])
         self.np = np
         self.act_low, self.act_high = e0.act_low, e0.act_high
+        self.unit_box = bool(np.all(e0.act_low == -1.0) and np.all(e0.act_high == 1.0))
         return {
             "op": "opened",
             "env_id": self.env_id,
@@ -116,7 +117,11 @@ class Worker:
         elif not isinstance(active, list) or not all(isinstance(i, int) and 0 <= i < k for i in active):
             # Checked before stepping anything, so a rejected request changes no env.
             return _bad(f"`active` must list env indices in [0, {k})")
-        actions = np.clip(actions, self.act_low, self.act_high)
+        # Policies act in [-1, 1]; a box other than [-1, 1] (Humanoid's is [-0.4, 0.4]) gets
+        # the affine map onto it. Meta-World's box is [-1, 1] and its actions pass unchanged.
+        actions = np.clip(actions, -1.0, 1.0)
+        if not self.unit_box:
+            actions = self.act_low + (actions + 1.0) * 0.5 * (self.act_high - self.act_low)
         obs = np.zeros((k, self.obs_dim), dtype=np.float32)
         rew = np.zeros(k, dtype=np.float64)
         flags = np.zeros((3, k), dtype=np.uint8)
