@@ -4,7 +4,7 @@
     .venv/bin/python examples/python/watch_metrics.py --router tcp/127.0.0.1:7447 [--run RUN]
 
 Every mcp node is a zenoh client of one router, so this script is one too. Training metrics
-(`mcp/v3/run/<run>/metrics`) and evaluation results (`mcp/v3/run/<run>/eval/<step>`) are
+(`mcp/v4/run/<run>/metrics`) and evaluation results (`mcp/v4/run/<run>/eval/<step>`) are
 JSON objects with `schema` and `kind` fields (crates/proto); snapshots are bincode and not
 meant for Python. eclipse-zenoh is pinned to the Rust side's version (1.10.2) in
 crates/sim-bridge/python/requirements.txt.

@@ -113,6 +113,7 @@ fn publish_garbage(session: &zenoh::Session, run: &Id) {
         snapshot_unix_ms: 0,
         started_unix_ms: 0,
         mixture: None,
+        score_by: Default::default(),
     };
     let mut json: serde_json::Value = serde_json::from_slice(
         &codec::encode_json(&EvalResult {
@@ -445,6 +446,7 @@ fn python_example_prints_live_metrics() {
         snapshot_unix_ms: 1,
         started_unix_ms: 2,
         mixture: None,
+        score_by: Default::default(),
     };
     let out = {
         let (tx, rx) = std::sync::mpsc::channel();

@@ -171,9 +171,11 @@ pub struct GenPrefsArgs {
     seed: u64,
     #[arg(long, default_value_t = 25)]
     segment_len: usize,
-    /// Return difference below which a pair is a tie (y = 0.5).
-    #[arg(long, default_value_t = 12.5)]
-    tie_threshold: f64,
+    /// Return difference below which a pair is a tie (y = 0.5): a number (12.5, LiRE's value
+    /// for Meta-World's rewards in [0, 10]), or `auto` for 5 % of the data's largest segment
+    /// return difference, 0.05 · L · (max r − min r) — the rule for other reward scales.
+    #[arg(long, default_value = "12.5", value_parser = parse_tie)]
+    tie_threshold: Tie,
     /// Probability of flipping each label (paper Fig. 2b).
     #[arg(long, default_value_t = 0.0)]
     flip: f64,
@@ -181,12 +183,32 @@ pub struct GenPrefsArgs {
     out: PathBuf,
 }
 
+/// `--tie-threshold`: a fixed return difference or the data-scaled rule.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Tie {
+    Fixed(f64),
+    Auto,
+}
+
+fn parse_tie(s: &str) -> Result<Tie, String> {
+    if s == "auto" {
+        return Ok(Tie::Auto);
+    }
+    match s.parse::<f64>() {
+        Ok(t) if t.is_finite() && t >= 0.0 => Ok(Tie::Fixed(t)),
+        _ => Err(format!("`{s}` is neither `auto` nor a finite number ≥ 0")),
+    }
+}
+
 pub fn gen_prefs(a: GenPrefsArgs) -> Result<()> {
     let data = Dataset::load(&a.data)?;
     let s = PrefSampling {
         n: a.pairs,
         segment_len: a.segment_len,
-        tie_threshold: a.tie_threshold,
+        tie_threshold: match a.tie_threshold {
+            Tie::Fixed(t) => t,
+            Tie::Auto => PrefSampling::scaled_tie_threshold(&data, a.segment_len),
+        },
         flip_prob: a.flip,
         seed: a.seed,
     };
@@ -202,10 +224,11 @@ pub fn gen_prefs(a: GenPrefsArgs) -> Result<()> {
         a.out.display()
     );
     println!(
-        "preferences {}  (seed {}, flip {})",
+        "preferences {}  (seed {}, flip {}, tie threshold {:.3})",
         a.out.display(),
         a.seed,
-        a.flip
+        a.flip,
+        s.tie_threshold
     );
     println!("{}", prefs.stats());
     Ok(())

@@ -52,6 +52,23 @@ impl Default for PrefSampling {
     }
 }
 
+impl PrefSampling {
+    /// The tie threshold scaled to a dataset's reward scale: 5 % of the largest possible
+    /// return difference of two segments, 0.05 · L · (max r − min r) over its per-step rewards.
+    /// Meta-World's rewards span [0, 10], where this is the LiRE value 12.5 for L = 25 (the
+    /// default, which stays fixed for Meta-World); tasks with other reward scales (MuJoCo's
+    /// Ant and Humanoid) use this (`mcp gen-prefs --tie-threshold auto`).
+    pub fn scaled_tie_threshold(data: &Dataset, segment_len: usize) -> f64 {
+        let (lo, hi) = data
+            .rewards
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &r| {
+                (lo.min(r), hi.max(r))
+            });
+        0.05 * segment_len as f64 * f64::from((hi - lo).max(0.0))
+    }
+}
+
 /// Label balance of a preference set.
 #[derive(Debug, Clone, Serialize)]
 pub struct PrefStats {

@@ -376,6 +376,7 @@ mod tests {
             snapshot_unix_ms: 0,
             started_unix_ms: 0,
             mixture: None,
+            score_by: Default::default(),
         }
     }
 

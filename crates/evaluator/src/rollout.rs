@@ -18,7 +18,7 @@ use std::time::Instant;
 use mcp_learner::data::normals;
 use mcp_learner::snapshot::Actor;
 use mcp_proto::keys::Id;
-use mcp_proto::msg::{EvalProtocol, EvalResult, MixtureResult, PolicySnapshot};
+use mcp_proto::msg::{EvalProtocol, EvalResult, MixtureResult, PolicySnapshot, ScoreBy};
 use mcp_sim_bridge::EnvPool;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -74,6 +74,9 @@ pub struct EvalOutcome {
     pub worker_restarts: u32,
     /// The mixture of iterates on the same episodes, when the snapshot has one.
     pub mixture: Option<MixtureOutcome>,
+    /// What the task is scored by (success rate, or return for a task without a success
+    /// flag), from the environment's id.
+    pub score_by: ScoreBy,
 }
 
 /// A mixture of iterates evaluated: `picks[k]` episodes were played by member k.
@@ -120,19 +123,30 @@ impl EvalOutcome {
                 stochastic_success_rate: m.stochastic.success_rate,
                 stochastic_mean_return: m.stochastic.mean_return,
             }),
+            score_by: self.score_by,
         }
     }
 
-    /// One line for a log: both modes' success and return.
+    /// One line for a log: both modes' success and return (the return first, and no success,
+    /// for a task without a success flag).
     pub fn summary_line(&self) -> String {
         let (det, sto) = (&self.deterministic, &self.stochastic);
+        let scores = match self.score_by {
+            ScoreBy::Success => format!(
+                "success {:5.1} % deterministic, {:5.1} % stochastic  return {:8.1} / {:8.1}",
+                100.0 * det.success_rate,
+                100.0 * sto.success_rate,
+                det.mean_return,
+                sto.mean_return
+            ),
+            ScoreBy::Return => format!(
+                "return {:8.1} deterministic, {:8.1} stochastic (no success flag)",
+                det.mean_return, sto.mean_return
+            ),
+        };
         format!(
-            "step {:>7}: success {:5.1} % deterministic, {:5.1} % stochastic  return {:8.1} / {:8.1}  ({} episodes each, {:.1} s{})",
+            "step {:>7}: {scores}  ({} episodes each, {:.1} s{})",
             self.step,
-            100.0 * det.success_rate,
-            100.0 * sto.success_rate,
-            det.mean_return,
-            sto.mean_return,
             self.episodes,
             self.wall_s,
             if self.worker_restarts > 0 {
@@ -140,14 +154,23 @@ impl EvalOutcome {
             } else {
                 String::new()
             }
-        ) + &self.mixture.as_ref().map_or(String::new(), |m| {
-            format!(
-                "; mixture of {}: {:5.1} % / {:5.1} %",
-                m.picks.len(),
-                100.0 * m.deterministic.success_rate,
-                100.0 * m.stochastic.success_rate
-            )
-        })
+        ) + &self
+            .mixture
+            .as_ref()
+            .map_or(String::new(), |m| match self.score_by {
+                ScoreBy::Success => format!(
+                    "; mixture of {}: {:5.1} % / {:5.1} %",
+                    m.picks.len(),
+                    100.0 * m.deterministic.success_rate,
+                    100.0 * m.stochastic.success_rate
+                ),
+                ScoreBy::Return => format!(
+                    "; mixture of {}: return {:.1} / {:.1}",
+                    m.picks.len(),
+                    m.deterministic.mean_return,
+                    m.stochastic.mean_return
+                ),
+            })
     }
 }
 
@@ -392,6 +415,7 @@ pub fn evaluate_members(
         wall_s: t0.elapsed().as_secs_f64(),
         worker_restarts: 0,
         mixture: None,
+        score_by: mcp_sim_bridge::tasks::score_by(&pool.info().env_id),
     })
 }
 

@@ -334,7 +334,7 @@ mod tests {
     fn keys_round_trip() {
         let run = Id::new("mcp-drawer-open-s0").unwrap();
         let k = snapshot(Some(&run), Some(5000));
-        assert_eq!(k, "mcp/v3/run/mcp-drawer-open-s0/snapshot/5000");
+        assert_eq!(k, "mcp/v4/run/mcp-drawer-open-s0/snapshot/5000");
         assert_eq!(parse_run_step(&k, "snapshot"), Some((run.clone(), 5000)));
         assert_eq!(parse_run_step(&k, "eval"), None);
         assert_eq!(
@@ -342,14 +342,14 @@ mod tests {
             Some((run.clone(), 7))
         );
         assert_eq!(
-            parse_run_step("mcp/v3/run/x/snapshot/notanumber", "snapshot"),
+            parse_run_step("mcp/v4/run/x/snapshot/notanumber", "snapshot"),
             None
         );
         // A key of another schema version is not ours.
         assert_eq!(parse_run_step("mcp/v1/run/x/snapshot/1", "snapshot"), None);
         assert_eq!(
             snapshot(Some(&run), None),
-            "mcp/v3/run/mcp-drawer-open-s0/snapshot/*"
+            "mcp/v4/run/mcp-drawer-open-s0/snapshot/*"
         );
     }
 

@@ -25,7 +25,9 @@ pub use msg::*;
 /// that an older peer could misread; peers with another version reject the message.
 /// v2: policy heads in `PolicyArch`; both evaluation modes in `EvalResult`.
 /// v3: the mixture of iterates (`PolicySnapshot.mixture`, `EvalResult.mixture`).
-pub const SCHEMA_VERSION: u16 = 3;
+/// v4: scoring by return for tasks without a success flag (`EvalResult.score_by`,
+/// `TrialOutcome::Done.score_by`).
+pub const SCHEMA_VERSION: u16 = 4;
 
 /// Errors from decoding or validating a wire message.
 #[derive(Debug, thiserror::Error, PartialEq)]

@@ -211,6 +211,58 @@ pub struct EvalResult {
     /// The snapshot's mixture of iterates on the same reset seeds, one member drawn uniformly
     /// per episode; `None` when the snapshot carries no mixture.
     pub mixture: Option<MixtureResult>,
+    /// What the task is scored by: success rate (Meta-World) or average total return (tasks
+    /// without a success flag). Records written before it existed read as success.
+    #[serde(default)]
+    pub score_by: ScoreBy,
+}
+
+/// What a task's evaluations are scored by: Meta-World tasks by success rate (the paper's
+/// Table 2), tasks without a success flag (gymnasium's Ant and Humanoid, Table 8) by average
+/// total return. Every result carries both figures and says which one is its score.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScoreBy {
+    #[default]
+    Success,
+    Return,
+}
+
+impl ScoreBy {
+    /// The deterministic (mean action) score of a result.
+    pub fn deterministic(self, r: &EvalResult) -> f64 {
+        match self {
+            ScoreBy::Success => r.success_rate,
+            ScoreBy::Return => r.mean_return,
+        }
+    }
+
+    /// The stochastic (sampled action) score of a result.
+    pub fn stochastic(self, r: &EvalResult) -> f64 {
+        match self {
+            ScoreBy::Success => r.stochastic_success_rate,
+            ScoreBy::Return => r.stochastic_mean_return,
+        }
+    }
+
+    /// The deterministic score of a result's mixture of iterates.
+    pub fn mixture(self, m: &MixtureResult) -> f64 {
+        match self {
+            ScoreBy::Success => m.success_rate,
+            ScoreBy::Return => m.mean_return,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ScoreBy::Success => "success",
+            ScoreBy::Return => "return",
+        }
+    }
+
+    pub fn is_success(&self) -> bool {
+        *self == ScoreBy::Success
+    }
 }
 
 /// A mixture of iterates evaluated: episode `i` is played (both ways) by the member a stream
@@ -284,9 +336,10 @@ pub struct Lease {
 /// How a trial ended.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum TrialOutcome {
-    /// Score = mean of the last 5 evaluations; curve = (step, success rate).
+    /// Score = mean of the last 5 evaluations; curve = (step, score), the score being the
+    /// success rate, or the return for a task scored by return (`score_by`).
     Done {
-        /// Mean deterministic success of the last 5 evaluations, and its curve.
+        /// Mean deterministic score of the last 5 evaluations, and its curve.
         score: f64,
         curve: Vec<(u64, f64)>,
         /// The same score with sampled actions (0 in journals written before both were kept).
@@ -295,6 +348,10 @@ pub enum TrialOutcome {
         /// The same score of the mixture of iterates, when the run outputs one.
         #[serde(default)]
         mixture_score: Option<f64>,
+        /// What the scores are: success rates (journals written before this existed) or
+        /// average total returns.
+        #[serde(default)]
+        score_by: ScoreBy,
     },
     Failed {
         reason: String,
@@ -513,6 +570,7 @@ impl TrialResult {
                 curve,
                 stochastic_score,
                 mixture_score,
+                ..
             } => {
                 finite("score", *score)?;
                 finite("stochastic_score", *stochastic_score)?;

@@ -63,6 +63,7 @@ fn eval_result() -> EvalResult {
             stochastic_success_rate: 0.0,
             stochastic_mean_return: 1.0,
         }),
+        score_by: ScoreBy::Return,
     }
 }
 

@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 
 use mcp_proto::codec;
 use mcp_proto::keys::{self, Id, NodeRole};
-use mcp_proto::msg::{EvalResult, TrainingMetrics};
+use mcp_proto::msg::{EvalResult, ScoreBy, TrainingMetrics};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 use zenoh::query::Query;
@@ -196,9 +196,13 @@ pub struct RecorderSummary {
 /// The plot of one run.
 pub fn plot_run(dir: &Path, run: &Id, view: &RunView) -> Result<PathBuf> {
     let path = dir.join("curve.png");
+    let what = match view.score_by() {
+        ScoreBy::Success => "success rate",
+        ScoreBy::Return => "average return",
+    };
     let title = match &view.metrics {
-        Some(m) => format!("{run}: success rate ({} steps)", m.total_steps),
-        None => format!("{run}: success rate"),
+        Some(m) => format!("{run}: {what} ({} steps)", m.total_steps),
+        None => format!("{run}: {what}"),
     };
     learning_curves(
         &path,
@@ -393,10 +397,14 @@ pub fn run(cfg: &RecorderConfig, stop: Arc<AtomicBool>) -> Result<RecorderSummar
             };
             if complete && !f.plotted_complete {
                 f.plotted_complete = true;
+                let (k, unit) = match view.score_by() {
+                    ScoreBy::Success => (100.0, " %"),
+                    ScoreBy::Return => (1.0, " return"),
+                };
                 println!(
-                    "run {run} complete: score {:.1} % deterministic, {:.1} % stochastic (mean of the last 5 of {} evaluations); plot {}",
-                    100.0 * view.score(5).unwrap_or(0.0),
-                    100.0 * view.stochastic_score(5).unwrap_or(0.0),
+                    "run {run} complete: score {:.1}{unit} deterministic, {:.1}{unit} stochastic (mean of the last 5 of {} evaluations); plot {}",
+                    k * view.score(5).unwrap_or(0.0),
+                    k * view.stochastic_score(5).unwrap_or(0.0),
                     view.evals.len(),
                     path.display()
                 );

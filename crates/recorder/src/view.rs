@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use mcp_proto::keys::Id;
-use mcp_proto::msg::{EvalResult, TrainingMetrics};
+use mcp_proto::msg::{EvalResult, ScoreBy, TrainingMetrics};
 
 /// One run's state.
 #[derive(Debug, Clone, Default)]
@@ -44,20 +44,27 @@ impl RunView {
         }
     }
 
-    /// (step, deterministic success rate) in step order.
+    /// (step, deterministic score) in step order: each result's success rate, or its return
+    /// for a task scored by return (`EvalResult::score_by`).
     pub fn curve(&self) -> Vec<(u64, f64)> {
         self.evals
             .iter()
-            .map(|(s, r)| (*s, r.success_rate))
+            .map(|(s, r)| (*s, r.score_by.deterministic(r)))
             .collect()
     }
 
-    /// (step, stochastic success rate) in step order.
+    /// (step, stochastic score) in step order.
     pub fn stochastic_curve(&self) -> Vec<(u64, f64)> {
         self.evals
             .iter()
-            .map(|(s, r)| (*s, r.stochastic_success_rate))
+            .map(|(s, r)| (*s, r.score_by.stochastic(r)))
             .collect()
+    }
+
+    /// What this run's results are scored by (that of its latest result; success when it has
+    /// none yet).
+    pub fn score_by(&self) -> ScoreBy {
+        self.latest().map(|r| r.score_by).unwrap_or_default()
     }
 
     pub fn latest(&self) -> Option<&EvalResult> {
@@ -65,25 +72,28 @@ impl RunView {
     }
 
     pub fn best(&self) -> Option<&EvalResult> {
-        self.evals
-            .values()
-            .max_by(|a, b| a.success_rate.total_cmp(&b.success_rate))
+        self.evals.values().max_by(|a, b| {
+            a.score_by
+                .deterministic(a)
+                .total_cmp(&b.score_by.deterministic(b))
+        })
     }
 
-    /// SPEC §5: the mean deterministic success of the last `k` evaluations.
+    /// SPEC §5: the mean deterministic score of the last `k` evaluations — success rate, or
+    /// average total return for tasks without a success flag (`EvalResult::score_by`).
     pub fn score(&self, k: usize) -> Option<f64> {
-        self.last_mean(k, |r| Some(r.success_rate))
+        self.last_mean(k, |r| Some(r.score_by.deterministic(r)))
     }
 
-    /// The same for the stochastic success.
+    /// The same for the stochastic score.
     pub fn stochastic_score(&self, k: usize) -> Option<f64> {
-        self.last_mean(k, |r| Some(r.stochastic_success_rate))
+        self.last_mean(k, |r| Some(r.score_by.stochastic(r)))
     }
 
     /// The same for the mixture of iterates, over the last `k` results that carry one
     /// (`None` when none does).
     pub fn mixture_score(&self, k: usize) -> Option<f64> {
-        self.last_mean(k, |r| r.mixture.as_ref().map(|m| m.success_rate))
+        self.last_mean(k, |r| r.mixture.as_ref().map(|m| r.score_by.mixture(m)))
     }
 
     /// The mean of `rate` over the last `k` results it has a value for.
@@ -165,6 +175,7 @@ mod tests {
             snapshot_unix_ms: 0,
             started_unix_ms: 0,
             mixture: None,
+            score_by: Default::default(),
         }
     }
 
@@ -188,6 +199,28 @@ mod tests {
         assert_eq!(v.evals[&100].evaluator_id.as_str(), "a");
         assert_eq!(v.best().unwrap().step, 300);
         assert_eq!(v.score(2), Some((200.0 / 300.0 + 1.0) / 2.0));
+    }
+
+    /// A task without a success flag is scored by its return: the score, the curves and the
+    /// best result follow the returns, not the (always 0) success rates.
+    #[test]
+    fn a_task_scored_by_return_is_scored_by_its_return() {
+        let mut v = RunView::default();
+        for (s, ret) in [(0, 100.0), (100, 900.0), (200, 500.0)] {
+            v.add_eval(EvalResult {
+                success_rate: 0.0,
+                stochastic_success_rate: 0.0,
+                mean_return: ret,
+                stochastic_mean_return: ret / 2.0,
+                score_by: ScoreBy::Return,
+                ..eval(s, 0.0, "a")
+            });
+        }
+        assert_eq!(v.score_by(), ScoreBy::Return);
+        assert_eq!(v.score(2), Some(700.0));
+        assert_eq!(v.stochastic_score(2), Some(350.0));
+        assert_eq!(v.curve(), vec![(0, 100.0), (100, 900.0), (200, 500.0)]);
+        assert_eq!(v.best().unwrap().step, 100);
     }
 
     #[test]

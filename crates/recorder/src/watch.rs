@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use mcp_proto::codec;
 use mcp_proto::keys::{self, Id, NodeRole};
-use mcp_proto::msg::{EvalResult, Heartbeat, SweepProgress, TrainingMetrics};
+use mcp_proto::msg::{EvalResult, Heartbeat, ScoreBy, SweepProgress, TrainingMetrics};
 use zenoh::Wait;
 
 use crate::view::{RunView, Views};
@@ -48,6 +48,20 @@ pub struct WatchEnd {
 
 fn pct(x: f64) -> String {
     format!("{:.1}%", 100.0 * x)
+}
+
+/// A result's deterministic (or stochastic) score as shown: success in %, or the return for
+/// a task scored by return.
+fn score_text(r: &EvalResult, stochastic: bool) -> String {
+    let x = if stochastic {
+        r.score_by.stochastic(r)
+    } else {
+        r.score_by.deterministic(r)
+    };
+    match r.score_by {
+        ScoreBy::Success => pct(x),
+        ScoreBy::Return => format!("{x:.1}"),
+    }
 }
 
 /// The names of the values shown in the table: MCP's key losses when present, else the
@@ -116,12 +130,12 @@ pub fn table(
         let latest = v.latest().map_or("-".into(), |r| {
             format!(
                 "{} ({})@{}",
-                pct(r.success_rate),
-                pct(r.stochastic_success_rate),
+                score_text(r, false),
+                score_text(r, true),
                 r.step
             )
         });
-        let best = v.best().map_or("-".into(), |r| pct(r.success_rate));
+        let best = v.best().map_or("-".into(), |r| score_text(r, false));
         let evals = match v.missing_evals() {
             Some(missing) => format!("{}/{}", v.evals.len(), v.evals.len() + missing.len()),
             None => v.evals.len().to_string(),

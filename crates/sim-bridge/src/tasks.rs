@@ -75,6 +75,15 @@ pub fn metaworld_task(name: &str) -> Option<&'static str> {
     METAWORLD_TASKS.iter().copied().find(|t| *t == base)
 }
 
+/// How evaluations of `name` are scored: Meta-World tasks have a success flag and are scored
+/// by success rate; every other task (a gymnasium id such as Ant-v5) by average total return.
+pub fn score_by(name: &str) -> mcp_proto::msg::ScoreBy {
+    match metaworld_task(name) {
+        Some(_) => mcp_proto::msg::ScoreBy::Success,
+        None => mcp_proto::msg::ScoreBy::Return,
+    }
+}
+
 /// Whether `name` looks like a gymnasium id (`Ant-v5`, `ALE/Pong-v5`): it ends in `-v<digits>`
 /// and starts with a capital letter or holds a namespace.
 fn gymnasium_like(name: &str) -> bool {
@@ -124,6 +133,8 @@ mod tests {
         assert_eq!(metaworld_task("lever-pull-v2"), Some("lever-pull"));
         assert_eq!(metaworld_task("drawer-open-v3"), Some("drawer-open"));
         assert_eq!(metaworld_task("lever-pul"), None);
+        assert_eq!(score_by("lever-pull-v2"), mcp_proto::msg::ScoreBy::Success);
+        assert_eq!(score_by("Ant-v5"), mcp_proto::msg::ScoreBy::Return);
         assert!(check_task("sweep-into-v2").is_ok());
         let err = check_task("lever-pul").unwrap_err().to_string();
         assert!(

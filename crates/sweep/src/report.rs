@@ -5,7 +5,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use mcp_proto::msg::ParamValue;
+use mcp_proto::msg::{ParamValue, ScoreBy};
 use serde_json::json;
 
 use crate::spec::value_text;
@@ -26,6 +26,8 @@ pub struct ConfigResult {
     pub curves: Vec<(u64, Vec<(u64, f64)>)>,
     pub failed: usize,
     pub unfinished: usize,
+    /// What its scores are: success rates (shown in %) or average total returns.
+    pub score_by: ScoreBy,
 }
 
 impl ConfigResult {
@@ -64,8 +66,13 @@ impl ConfigResult {
     }
 
     fn cell(&self) -> String {
+        // Success rates in %, returns as they are.
+        let k = match self.score_by {
+            ScoreBy::Success => 100.0,
+            ScoreBy::Return => 1.0,
+        };
         match self.mean_std() {
-            Some((m, s)) => format!("{:.1} ± {:.1}", 100.0 * m, 100.0 * s),
+            Some((m, s)) => format!("{:.1} ± {:.1}", k * m, k * s),
             None if self.failed > 0 => "failed".into(),
             None => "—".into(),
         }
@@ -101,6 +108,7 @@ pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
                     curves: Vec::new(),
                     failed: 0,
                     unfinished: 0,
+                    score_by: ScoreBy::Success,
                 });
                 out.len() - 1
             }
@@ -112,8 +120,10 @@ pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
                 curve,
                 stochastic_score,
                 mixture_score,
+                score_by,
                 ..
             } => {
+                c.score_by = *score_by;
                 c.scores.push((t.spec.seed, *score));
                 c.stochastic_scores.push(*stochastic_score);
                 c.mixture_scores.extend(*mixture_score);
@@ -297,6 +307,10 @@ fn scores_entry(c: &ConfigResult) -> serde_json::Map<String, serde_json::Value> 
     e.insert("stochastic_mean".into(), json!(s_mean));
     e.insert("stochastic_std".into(), json!(s_std));
     e.insert("stochastic_scores".into(), json!(c.stochastic_scores));
+    if c.score_by == ScoreBy::Return {
+        // Success-scored entries stay as they were; these say their figures are returns.
+        e.insert("score_by".into(), json!("return"));
+    }
     if let Some((m, s)) = c.mixture_mean_std() {
         e.insert("mixture_mean".into(), json!(m));
         e.insert("mixture_std".into(), json!(s));
@@ -868,6 +882,7 @@ task = "lever-pull"
                     curve,
                     stochastic_score: score / 2.0,
                     mixture_score: mixture(i),
+                    score_by: Default::default(),
                 },
                 None => Event::Failed {
                     trial: tid.clone(),

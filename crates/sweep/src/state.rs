@@ -17,7 +17,7 @@ use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
 use mcp_proto::keys::Id;
-use mcp_proto::msg::{Lease, SweepProgress, TrialOutcome, TrialResult, TrialSpec};
+use mcp_proto::msg::{Lease, ScoreBy, SweepProgress, TrialOutcome, TrialResult, TrialSpec};
 use serde::{Deserialize, Serialize};
 
 use crate::{Result, SweepError};
@@ -63,6 +63,10 @@ pub enum Event {
         /// The mixture of iterates' score, for runs that output one.
         #[serde(default, skip_serializing_if = "Option::is_none")]
         mixture_score: Option<f64>,
+        /// What the scores are: success rates (written as nothing, as journals before it) or
+        /// average total returns.
+        #[serde(default, skip_serializing_if = "ScoreBy::is_success")]
+        score_by: ScoreBy,
     },
     /// Out of attempts.
     Failed {
@@ -88,6 +92,7 @@ pub enum Status {
         curve: Vec<(u64, f64)>,
         stochastic_score: f64,
         mixture_score: Option<f64>,
+        score_by: ScoreBy,
     },
     Failed {
         reason: String,
@@ -232,6 +237,7 @@ impl SweepState {
                 curve,
                 stochastic_score,
                 mixture_score,
+                score_by,
             } => {
                 let t = self.held(trial, lease_id, "result")?;
                 t.status = Status::Done {
@@ -241,6 +247,7 @@ impl SweepState {
                     curve: curve.clone(),
                     stochastic_score: *stochastic_score,
                     mixture_score: *mixture_score,
+                    score_by: *score_by,
                 };
                 Ok(())
             }
@@ -356,6 +363,7 @@ impl SweepState {
                 curve,
                 stochastic_score,
                 mixture_score,
+                score_by,
             } => Event::Done {
                 trial: r.trial_id.clone(),
                 lease_id: r.lease_id.clone(),
@@ -364,6 +372,7 @@ impl SweepState {
                 curve: curve.clone(),
                 stochastic_score: *stochastic_score,
                 mixture_score: *mixture_score,
+                score_by: *score_by,
             },
             TrialOutcome::Failed { reason } => self.end_attempt(
                 &r.trial_id,
@@ -730,6 +739,7 @@ mod tests {
                 curve: vec![(0, score)],
                 stochastic_score: score / 2.0,
                 mixture_score: None,
+                score_by: Default::default(),
             },
         }
     }

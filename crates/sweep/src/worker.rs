@@ -208,14 +208,21 @@ fn prefs_name(data: &str, n: &str, flip: &str, seed: u64) -> String {
     )
 }
 
-/// The trial's preference file, sampled once per (data, n, flip, seed) and shared.
+/// The trial's preference file, sampled once per (data, n, flip, seed) and shared. The tie
+/// threshold is LiRE's 12.5 for Meta-World tasks and scaled to the data's rewards for the
+/// others (`gen-prefs --tie-threshold auto`), so it follows the task's reward scale.
 fn prefs_file(
     cfg: &WorkerConfig,
+    task: &str,
     data: &str,
     n: &str,
     flip: &str,
     seed: u64,
 ) -> std::result::Result<PathBuf, String> {
+    let tie = match mcp_sim_bridge::tasks::metaworld_task(task) {
+        Some(_) => "12.5",
+        None => "auto",
+    };
     let dir = cfg.dir.join("prefs");
     std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
     let path = dir.join(prefs_name(data, n, flip, seed));
@@ -236,6 +243,8 @@ fn prefs_file(
                 flip,
                 "--seed",
                 &seed.to_string(),
+                "--tie-threshold",
+                tie,
                 "--out",
             ])
             .arg(&tmp)
@@ -276,7 +285,7 @@ fn run_trial(
         Ok(x) => x,
         Err(e) => return failed(e),
     };
-    let prefs = match prefs_file(cfg, &data, &n, &flip, t.seed) {
+    let prefs = match prefs_file(cfg, &task, &data, &n, &flip, t.seed) {
         Ok(p) => p,
         Err(e) => return failed(e),
     };
@@ -435,6 +444,7 @@ fn run_trial(
                 curve: v.curve(),
                 stochastic_score: v.stochastic_score(5).unwrap_or(0.0),
                 mixture_score: v.mixture_score(5),
+                score_by: v.score_by(),
             });
         }
         if v.is_done_training() {

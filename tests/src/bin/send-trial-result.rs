@@ -30,6 +30,7 @@ fn main() {
             curve: vec![(0, 1.0)],
             stochastic_score: 1.0,
             mixture_score: None,
+            score_by: Default::default(),
         },
     };
     let session = mcp_bus::open_client(&a[0]).unwrap();
