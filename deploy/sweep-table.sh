@@ -8,6 +8,7 @@
 #   deploy/sweep-table.sh table3-sweep-into   # λ1/λ2 on sweep-into → docs/results/table3-sweep-into.json
 #   deploy/sweep-table.sh table11  # λb on drawer-open and sweep-into → docs/results/table11.json
 #   deploy/sweep-table.sh variants # MCP, MCP-KNR, MCP-Factored, last iterate and mixture → docs/results/variants.json
+#   deploy/sweep-table.sh table8   # Oracle/MR/APPO/MCP on Ant-v5 and Humanoid-v5 (SAC data) → docs/results/table8.json
 # Makes the datasets it needs (200 episodes per task, seed 0, as deploy/main.sh does; for
 # the tasks where the default behaviour mix did not separate methods, the mix the yardstick
 # chose — docs/results/yardstick.json, `mode_weights`), then
@@ -26,7 +27,7 @@
 set -euo pipefail
 source "$(dirname "$0")/env.sh"
 cd "$MCP_ROOT"
-TABLE=${1:?usage: deploy/sweep-table.sh table2|table3|table3-sweep-into|table11|fig1a|fig2a|fig2b|variants [launch.sh options]}
+TABLE=${1:?usage: deploy/sweep-table.sh table2|table3|table3-sweep-into|table11|fig1a|fig2a|fig2b|variants|table8 [launch.sh options]}
 shift
 case $TABLE in
     table3) SPEC=deploy/sweeps/table3-drawer-open.toml; ID=table3-drawer-open; TASKS="drawer-open"
@@ -46,7 +47,9 @@ case $TABLE in
            OUT=(--sensitivity-out docs/results/table11.json) ;;
     variants) SPEC=deploy/sweeps/variants.toml; ID=variants; TASKS="drawer-open lever-pull"
            OUT=(--variants-out docs/results/variants.json) ;;
-    *) echo "unknown table $TABLE (table2, table3, table3-sweep-into, table11, fig1a, fig2a, fig2b, variants)" >&2
+    table8) SPEC=deploy/sweeps/table8.toml; ID=table8; TASKS="Ant-v5 Humanoid-v5"
+           OUT=(--comparison-out docs/results/table8.json) ;;
+    *) echo "unknown table $TABLE (table2, table3, table3-sweep-into, table11, fig1a, fig2a, fig2b, variants, table8)" >&2
        exit 2 ;;
 esac
 "$MCP_ROOT/deploy/setup.sh"
@@ -62,7 +65,24 @@ modes() {
         *) echo "" ;;
     esac
 }
+# MuJoCo tasks have no scripted experts: SAC's replay buffer, stopped at a "medium" return
+# (about half of what SAC reaches there). Hours on 2 cores; resumable (the same command).
+sac_target() {
+    case $1 in
+        Ant-v5) echo 2500 ;;
+        Humanoid-v5) echo 3000 ;;
+        *) echo "" ;;
+    esac
+}
 for task in $TASKS; do
+    TARGET=$(sac_target "$task")
+    if [ -n "$TARGET" ]; then
+        # Does nothing when the dataset was finished before; resumes an interrupted run.
+        echo "==> data/$task by SAC (seed 0, stop at a rolling return of $TARGET)"
+        "$MCP_BIN" gen-data --source sac --task "$task" --seed 0 --target-return "$TARGET" \
+            --max-env-steps 3000000 --out "data/$task/dataset.npz"
+        continue
+    fi
     if [ ! -f "data/$task/dataset.npz" ]; then
         MODES=$(modes "$task")
         echo "==> generating data/$task (200 episodes, seed 0${MODES:+, modes $MODES})"

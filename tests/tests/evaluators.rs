@@ -404,6 +404,62 @@ fn late_evaluators_fetch_missed_snapshots_and_skip_evaluated_ones() {
     learner.kill();
 }
 
+/// A learner stopped before anyone evaluated its snapshots, then an evaluator, then the
+/// learner resumed: the resumed learner publishes only the snapshots after its checkpoint,
+/// so the evaluator must ask its store for the ones from before the restart (the situation
+/// of every sweep whose machine went down with its evaluator).
+#[test]
+fn an_evaluator_catches_up_on_a_learner_that_resumes_after_it_started() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let (data, prefs) = small_dataset(dir);
+    let (_router, endpoint) = router(dir);
+    let run = Id::new("resumed-test").unwrap();
+    let session = mcp_bus::open_client(&endpoint).unwrap();
+    let (seen, _sub) = collect_results(&session, &run);
+    let run_dir = dir.join(run.as_str()).display().to_string();
+    let args = |extra: &[&str]| {
+        let mut a = fast_train_args(&data, &prefs, &run_dir, 60);
+        a.extend(["--router", &endpoint, "--run-id", run.as_str()].map(String::from));
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let spawn = |a: Vec<String>, log: &str| {
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+        Proc::spawn(&refs, &dir.join(log))
+    };
+    // Steps 0..25 with nobody evaluating: snapshots 0 and 20 stored, checkpoint at 20.
+    let mut first = spawn(args(&["--stop-after", "25"]), "first.log");
+    let st = first
+        .wait_exit(Duration::from_secs(300))
+        .expect("the first learner did not stop");
+    assert!(st.success(), "first learner: {st}");
+    let mut eval = evaluator(
+        &endpoint,
+        "resume-1",
+        run.as_str(),
+        4,
+        &dir.join("resume-1.log"),
+    );
+    wait_until(Duration::from_secs(60), || {
+        std::fs::read_to_string(dir.join("resume-1.log"))
+            .unwrap_or_default()
+            .contains("evaluator ready")
+    });
+    let mut second = spawn(args(&["--resume", "--linger", "120"]), "second.log");
+    wait_until(Duration::from_secs(300), || seen.lock().unwrap().len() >= 4);
+    std::thread::sleep(Duration::from_secs(3));
+    let mut steps: Vec<u64> = seen.lock().unwrap().iter().map(|r| r.step).collect();
+    steps.sort_unstable();
+    assert_eq!(steps, vec![0, 20, 40, 60], "each snapshot evaluated once");
+    eval.signal("INT");
+    assert!(
+        eval.wait_exit(Duration::from_secs(20))
+            .is_some_and(|s| s.success())
+    );
+    second.kill();
+}
+
 #[test]
 fn python_example_prints_live_metrics() {
     let tmp = tempfile::tempdir().unwrap();

@@ -6,6 +6,7 @@
 //! ledger (claims, results, liveliness, queries, heartbeats); the evaluation thread owns the
 //! env pool and the policy. So claims are answered and settled while an evaluation runs.
 
+use std::collections::HashSet;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex};
@@ -155,6 +156,7 @@ pub fn run(
     };
     let mut ledger = Ledger::new(me.clone());
     let before = ledger.pending();
+    let mut seen_runs = HashSet::new();
     for ev in catch_up(&session, &keys, &dropped)? {
         match ev {
             Event::Result(r) => {
@@ -162,6 +164,7 @@ pub fn run(
             }
             Event::Claim(c) => ledger.on_claim(&c),
             Event::Snapshot(s) => {
+                seen_runs.insert(s.run_id.clone());
                 ledger.on_snapshot(s);
             }
             _ => {}
@@ -194,6 +197,7 @@ pub fn run(
         dropped: dropped.clone(),
         linked: true,
         quiet_until: None,
+        seen_runs,
     };
     let outcome = node.control_loop(&rx, &stop);
     // Hand back what we hold, so another evaluator takes it at once.
@@ -255,6 +259,9 @@ struct Control<'a> {
     linked: bool,
     /// After a reconnection, no proposals before this (peers rejoin seconds apart).
     quiet_until: Option<Instant>,
+    /// Runs whose stores this evaluator has caught up on (at start-up, or when their first
+    /// snapshot arrived).
+    seen_runs: HashSet<Id>,
 }
 
 /// What the catch-up queries ask for, and how long they wait for answers.
@@ -264,6 +271,18 @@ struct CatchUpKeys {
     claim: String,
     snapshot: String,
     wait: Duration,
+}
+
+impl CatchUpKeys {
+    /// The results, claims and stored snapshots of one run.
+    fn for_run(run: &Id, wait: Duration) -> Self {
+        Self {
+            result: keys::eval_result(Some(run), None),
+            claim: keys::eval_claim(Some(run), None),
+            snapshot: keys::snapshot(Some(run), None),
+            wait,
+        }
+    }
 }
 
 /// Asks the other nodes for the results they hold, the evaluators for their live claims and
@@ -387,6 +406,13 @@ impl Control<'_> {
                 let (run, step) = (s.run_id.clone(), s.step);
                 if self.ledger.on_snapshot(s) {
                     tracing::debug!(%run, step, "new scheduled snapshot");
+                }
+                if self.seen_runs.insert(run.clone()) {
+                    // A run this evaluator has not caught up on: a learner that started (or
+                    // resumed) after it. A resumed one may hold snapshots from before its
+                    // restart that nobody evaluated (the evaluator then died with it), and it
+                    // does not publish them again: ask its store, after its results.
+                    self.spawn_catch_up(CatchUpKeys::for_run(&run, self.keys.wait));
                 }
             }
             Event::Claim(c) => {
@@ -540,22 +566,22 @@ impl Control<'_> {
                     resent_results = mine.len(),
                     "evaluator reconnected to the router; catching up on what was missed"
                 );
-                let (session, keys, dropped, tx) = (
-                    self.session.clone(),
-                    self.keys.clone(),
-                    self.dropped.clone(),
-                    self.tx.clone(),
-                );
-                std::thread::spawn(move || match catch_up(&session, &keys, &dropped) {
-                    Ok(events) => {
-                        for ev in events {
-                            let _ = tx.send(ev);
-                        }
-                    }
-                    Err(e) => tracing::warn!("catch-up after reconnection: {e}"),
-                });
+                self.spawn_catch_up(self.keys.clone());
             }
         }
+    }
+
+    /// Runs [`catch_up`] on `keys` in a thread of its own, its events sent to this loop.
+    fn spawn_catch_up(&self, keys: CatchUpKeys) {
+        let (session, dropped, tx) = (self.session.clone(), self.dropped.clone(), self.tx.clone());
+        std::thread::spawn(move || match catch_up(&session, &keys, &dropped) {
+            Ok(events) => {
+                for ev in events {
+                    let _ = tx.send(ev);
+                }
+            }
+            Err(e) => tracing::warn!("catch-up on {}: {e}", keys.snapshot),
+        });
     }
 
     /// Releases the proposal and the current evaluation (on shutdown).
