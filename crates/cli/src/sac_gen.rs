@@ -138,6 +138,7 @@ pub fn gen_sac(a: &GenDataArgs) -> Result<()> {
         "target": g.target(),
         "outcome": outcome,
         "config": cfg.to_toml(),
+        "command": std::env::args().collect::<Vec<_>>().join(" "),
     });
     mcp_learner::io::write_atomic(&desc_path, serde_json::to_string_pretty(&desc)?.as_bytes())?;
     std::fs::remove_dir_all(&ckpt).with_context(|| format!("removing {}", ckpt.display()))?;

@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use mcp_learner::Replay;
-use rand_chacha::ChaCha8Rng;
+pub use mcp_learner::io::RngState;
 use serde::{Deserialize, Serialize};
 
 use crate::generator::EpisodeEnd;
@@ -28,31 +28,6 @@ pub struct Running {
     pub rows: Vec<u64>,
     pub ret: f64,
     pub success: bool,
-}
-
-/// A ChaCha stream's position.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RngState {
-    seed: [u8; 32],
-    stream: u64,
-    word_pos: u128,
-}
-
-impl RngState {
-    pub fn of(rng: &ChaCha8Rng) -> Self {
-        Self {
-            seed: rng.get_seed(),
-            stream: rng.get_stream(),
-            word_pos: rng.get_word_pos(),
-        }
-    }
-
-    pub fn restore(&self) -> ChaCha8Rng {
-        let mut rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(self.seed);
-        rng.set_stream(self.stream);
-        rng.set_word_pos(self.word_pos);
-        rng
-    }
 }
 
 /// Everything of a run but its buffer.

@@ -167,6 +167,11 @@ impl Generator {
         self.pool.info()
     }
 
+    /// Whether the task has a success flag (Meta-World).
+    fn has_success(&self) -> bool {
+        self.pool.info().kind == "metaworld"
+    }
+
     pub fn target(&self) -> Target {
         self.target
     }
@@ -181,7 +186,11 @@ impl Generator {
             env_steps: self.env_steps,
             max_env_steps: self.cfg.max_env_steps,
             episodes: self.finished.len() as u64,
-            rolling_success: self.rolling(|e| f64::from(u8::from(e.success))),
+            // Tasks without a success flag have no success rate (not a rate of 0).
+            rolling_success: self
+                .has_success()
+                .then(|| self.rolling(|e| f64::from(u8::from(e.success))))
+                .flatten(),
             rolling_return: self.rolling(|e| e.ret),
             updates: self.sac.updates(),
             alpha: self.sac.alpha(),
@@ -308,11 +317,16 @@ impl Generator {
         self.learn()
     }
 
+    /// The environments with (`true`) or without an unfinished episode.
+    fn envs_running(&self, running: bool) -> Vec<usize> {
+        (0..self.slots.len())
+            .filter(|&i| self.slots[i].running.is_some() == running)
+            .collect()
+    }
+
     /// Resets every environment without an episode, giving each the next episode id.
     fn reset_idle(&mut self) -> Result<()> {
-        let idle: Vec<usize> = (0..self.slots.len())
-            .filter(|&i| self.slots[i].running.is_none())
-            .collect();
+        let idle = self.envs_running(false);
         if idle.is_empty() {
             return Ok(());
         }
@@ -449,9 +463,7 @@ impl Generator {
     /// Resets each unfinished episode's env with its seed and steps it through its recorded
     /// actions; every observation must equal the recorded one exactly.
     fn replay_unfinished(&mut self) -> Result<()> {
-        let envs: Vec<usize> = (0..self.slots.len())
-            .filter(|&i| self.slots[i].running.is_some())
-            .collect();
+        let envs = self.envs_running(true);
         if envs.is_empty() {
             return Ok(());
         }
@@ -521,7 +533,7 @@ impl Generator {
                 .flat_map(|&r| src[r * w..(r + 1) * w].iter().copied())
                 .collect()
         };
-        let has_success = self.pool.info().kind == "metaworld";
+        let has_success = self.has_success();
         Ok(Dataset::from_columns(
             path,
             d,

@@ -8,13 +8,13 @@ use crate::data::TrainData;
 use crate::dynamics_mle::DynamicsReport;
 use crate::dynamics_model::Dynamics;
 use crate::error::{LearnerError, Result};
-use crate::io::{load_module, module_bytes, write_atomic};
+use crate::io::{RngState, load_module, module_bytes, optim_bytes, write_atomic};
 use crate::mcp::{Fitted, Mcp, Pretrained};
 use crate::nets::{EnsMlp, RewardEnsemble};
 use crate::reward_mle::RewardReport;
 use crate::rollout::Models;
 use burn::module::Module;
-use burn::tensor::{Bytes, Device};
+use burn::tensor::Device;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -289,9 +289,9 @@ struct LoopState {
     fingerprint: u64,
     config: String,
     step: u64,
-    rng_seed: [u8; 32],
-    rng_stream: u64,
-    rng_word_pos: u128,
+    /// bincode writes a nested struct as its fields in order: the layout of the flat
+    /// `rng_seed, rng_stream, rng_word_pos` it replaced.
+    rng: RngState,
 }
 
 impl LoopState {
@@ -302,9 +302,7 @@ impl LoopState {
             fingerprint,
             config: cfg.to_toml(),
             step,
-            rng_seed: rng.get_seed(),
-            rng_stream: rng.get_stream(),
-            rng_word_pos: rng.get_word_pos(),
+            rng: RngState::of(rng),
         }
     }
 
@@ -314,10 +312,7 @@ impl LoopState {
 
     /// The random stream at the recorded position.
     fn rng(&self) -> ChaCha8Rng {
-        let mut rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(self.rng_seed);
-        rng.set_stream(self.rng_stream);
-        rng.set_word_pos(self.rng_word_pos);
-        rng
+        self.rng.restore()
     }
 }
 
@@ -334,19 +329,12 @@ fn read(path: &Path) -> Result<Vec<u8>> {
     })
 }
 
-fn optim_bytes(o: &burn::optim::ModuleOptimizer) -> Result<Vec<u8>> {
-    o.into_bytes()
-        .map(|b| b.to_vec())
-        .map_err(|e| LearnerError::Snapshot(e.to_string()))
-}
-
 fn load_optim(
     o: burn::optim::ModuleOptimizer,
     bytes: &[u8],
     path: &Path,
 ) -> Result<burn::optim::ModuleOptimizer> {
-    o.from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
-        .map_err(|e| ckpt_err(path, format!("optimizer state: {e}")))
+    crate::io::load_optim(o, bytes).map_err(|e| ckpt_err(path, format!("optimizer state: {e}")))
 }
 
 fn reward_template(cfg: &LearnerConfig, data: &TrainData, device: &Device) -> RewardEnsemble {

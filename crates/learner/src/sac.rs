@@ -18,7 +18,7 @@
 use crate::config::SacConfig;
 use crate::data::{normals, sample_indices};
 use crate::error::{LearnerError, Result, finite};
-use crate::io::{load_module, module_bytes};
+use crate::io::{RngState, load_module, load_optim, module_bytes, optim_bytes};
 use crate::nets::{Activation, EnsMlp, Policy, PolicyHead, param, scalar, tensor2, to_vec};
 use crate::optim::{adam, soft_update};
 use crate::streams::{self, stream};
@@ -179,9 +179,7 @@ struct SacState {
     obs_dim: usize,
     act_dim: usize,
     updates: u64,
-    rng_seed: [u8; 32],
-    rng_stream: u64,
-    rng_word_pos: u128,
+    rng: RngState,
     q: Vec<u8>,
     q_target: Vec<u8>,
     policy: Vec<u8>,
@@ -394,26 +392,19 @@ impl Sac {
 
     /// The whole state: config, weights, Adam moments, the update stream's position.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        let opt = |o: &ModuleOptimizer| {
-            o.into_bytes()
-                .map(|b| b.to_vec())
-                .map_err(|e| LearnerError::Snapshot(e.to_string()))
-        };
         let state = SacState {
             config: toml::to_string(&self.cfg).map_err(|e| LearnerError::Config(e.to_string()))?,
             obs_dim: self.obs_dim,
             act_dim: self.act_dim,
             updates: self.updates,
-            rng_seed: self.rng.get_seed(),
-            rng_stream: self.rng.get_stream(),
-            rng_word_pos: self.rng.get_word_pos(),
+            rng: RngState::of(&self.rng),
             q: module_bytes(&self.q)?,
             q_target: module_bytes(&self.q_target)?,
             policy: module_bytes(&self.policy)?,
             temperature: module_bytes(&self.temperature)?,
-            q_optim: opt(&self.q_optim)?,
-            pi_optim: opt(&self.pi_optim)?,
-            alpha_optim: opt(&self.alpha_optim)?,
+            q_optim: optim_bytes(&self.q_optim)?,
+            pi_optim: optim_bytes(&self.pi_optim)?,
+            alpha_optim: optim_bytes(&self.alpha_optim)?,
         };
         bincode::serde::encode_to_vec(&state, bincode::config::standard())
             .map_err(|e| LearnerError::Snapshot(e.to_string()))
@@ -440,18 +431,13 @@ impl Sac {
         t.q_target = load_module(t.q_target.clone(), &state.q_target, "q_target")?;
         t.policy = load_module(t.policy.clone(), &state.policy, "policy")?;
         t.temperature = load_module(t.temperature.clone(), &state.temperature, "temperature")?;
-        let load = |o: ModuleOptimizer, b: &[u8], what: &str| {
-            o.from_bytes(burn::tensor::Bytes::from_bytes_vec(b.to_vec()))
-                .map_err(|e| bad(what, &e))
-        };
+        let load =
+            |o: ModuleOptimizer, b: &[u8], what: &str| load_optim(o, b).map_err(|e| bad(what, &e));
         t.q_optim = load(t.q_optim, &state.q_optim, "q optimizer")?;
         t.pi_optim = load(t.pi_optim, &state.pi_optim, "pi optimizer")?;
         t.alpha_optim = load(t.alpha_optim, &state.alpha_optim, "alpha optimizer")?;
         t.updates = state.updates;
-        let mut rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(state.rng_seed);
-        rng.set_stream(state.rng_stream);
-        rng.set_word_pos(state.rng_word_pos);
-        t.rng = rng;
+        t.rng = state.rng.restore();
         Ok(t)
     }
 }
