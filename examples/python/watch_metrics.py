@@ -17,7 +17,7 @@ import sys
 
 import zenoh
 
-SCHEMA = 3
+SCHEMA = 4
 
 
 def main() -> int:
