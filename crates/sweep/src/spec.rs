@@ -651,12 +651,13 @@ mod shipped {
                     "fig2b" => 30,    // 2 algorithms × 5 flip probabilities × 3 seeds
                     "table11" => 30,  // 2 tasks × 5 λb × 3 seeds
                     "variants" => 18, // 2 tasks × MCP and its 2 §5 variants × 3 seeds
+                    "table8" => 24,   // Ant, Humanoid × Oracle, MR, APPO, MCP × 3 seeds
                     other => panic!("{other}: add its trial count here"),
                 };
                 assert_eq!(s.trials.len(), want, "{}", p.display());
                 n += 1;
             }
         }
-        assert_eq!(n, 8);
+        assert_eq!(n, 9);
     }
 }
