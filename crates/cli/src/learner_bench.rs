@@ -1,6 +1,9 @@
 //! `mcp bench-learner`: MCP gradient steps/s with the paper's batch sizes, split into the
 //! model update (a) and the policy update (b) (paper Table 10), plus pre-training times;
-//! with `--baselines`, the Table 2 baselines' steps/s beside MCP's (paper Table 9).
+//! with `--baselines`, the Table 2 baselines' steps/s beside MCP's (paper Table 9); with
+//! `--torch-reference`, ours against the PyTorch reference step in alternating trials of the
+//! same run (`../shared/perf/torch_mcp_step.py`: mode A = model update every step, mode B =
+//! the authors' configuration).
 
 use anyhow::{Context, Result};
 use clap::Args;
@@ -38,6 +41,19 @@ pub struct BenchLearnerArgs {
     /// cpu, cuda or wgpu (see `mcp train --device`); the JSON names it.
     #[arg(long, default_value = "cpu", value_parser = crate::train::parse_device)]
     pub device: mcp_learner::device::DeviceChoice,
+    /// The PyTorch reference step (`torch_mcp_step.py`): time it against ours in alternating
+    /// trials, mode A then mode B, and write both figures and the ratios ours / PyTorch.
+    #[arg(long, value_name = "PY")]
+    pub torch_reference: Option<PathBuf>,
+    /// The Python that has torch for `--torch-reference` (a venv of its own).
+    #[arg(long, default_value = "python3")]
+    pub torch_python: PathBuf,
+    /// Alternating trials per mode with `--torch-reference`.
+    #[arg(long, default_value_t = 3)]
+    pub trials: usize,
+    /// Seconds per trial with `--torch-reference` (whole blocks of steps, as the reference).
+    #[arg(long, default_value_t = 10.0)]
+    pub trial_seconds: f64,
 }
 
 fn time_n(n: u64, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
@@ -49,6 +65,11 @@ fn time_n(n: u64, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
 }
 
 pub fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
+    // Timed as `mcp train` runs: inside the learner's thread pool.
+    mcp_learner::threads::in_pool(|| bench_learner_inner(a))?
+}
+
+fn bench_learner_inner(a: BenchLearnerArgs) -> Result<()> {
     mcp_learner::device::select(a.device).context("--device")?;
     let dataset = Dataset::load(&a.data)?;
     let prefs = Preferences::load(&a.prefs, &dataset)?;
@@ -126,6 +147,9 @@ pub fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
         fields.insert(format!("{prefix}model_update_ms"), json!(model_s * 1e3));
         fields.insert(format!("{prefix}policy_update_ms"), json!(policy_s * 1e3));
     }
+    if let Some(script) = &a.torch_reference {
+        side_by_side(&a, script, &cfg, &data, &hat, &mut fields)?;
+    }
     if a.baselines {
         let mcp_sps = fields
             .get("mcp_steps_per_s")
@@ -178,4 +202,210 @@ pub fn bench_learner(a: BenchLearnerArgs) -> Result<()> {
         println!("{}", Value::Object(fields));
     }
     Ok(())
+}
+
+/// The two step variants of the PyTorch reference, as our config: mode A (Algorithm 2 read
+/// literally: the model update every step, the reparameterised policy update through an
+/// l = 3 rollout) and mode B (the authors' code: the model update every 50 steps, REINFORCE
+/// over l = 2 mean-dynamics rollouts); `block` is the reference's trial unit in steps.
+const TORCH_MODES: [(char, &[&str], u64); 2] = [
+    ('A', &["mcp.model_update_period=1", "mcp.rollout_len=3"], 2),
+    (
+        'B',
+        &[
+            "mcp.model_update_period=50",
+            "mcp.policy_grad=\"reinforce\"",
+            "mcp.rollout_len=2",
+        ],
+        50,
+    ),
+];
+
+/// Ours against `torch_mcp_step.py` in the same run: per mode, `trials` rounds of one trial
+/// of ours then one of PyTorch's (each whole blocks of steps for `trial_seconds`), medians
+/// and ratios ours / PyTorch into `fields`.
+fn side_by_side(
+    a: &BenchLearnerArgs,
+    script: &std::path::Path,
+    cfg: &LearnerConfig,
+    data: &TrainData,
+    hat: &mcp_learner::Pretrained,
+    fields: &mut Map<String, Value>,
+) -> Result<()> {
+    anyhow::ensure!(
+        script.is_file(),
+        "--torch-reference {}: no such file",
+        script.display()
+    );
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut rounds = Vec::new();
+    for (mode, sets, block) in TORCH_MODES {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        let mut mcp = Mcp::new(
+            cfg.clone().apply(None, &sets)?,
+            data.clone(),
+            hat.clone(),
+            training_device(),
+        )?;
+        let warm = Instant::now();
+        while warm.elapsed().as_secs_f64() < 3.0 {
+            for _ in 0..block {
+                mcp.train_step()?;
+            }
+        }
+        let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+        for i in 0..a.trials {
+            let t = our_trial(&mut mcp, block, a.trial_seconds)?;
+            println!(
+                "  mode {mode} trial {i}: ours {:.3} steps/s (other-cpu {:.2} cores)",
+                t.steps_per_s, t.other_cpu_cores
+            );
+            let r = torch_trial(a, script, mode, threads)?;
+            println!(
+                "  mode {mode} trial {i}: PyTorch {:.3} steps/s (other-cpu {:.2} cores)",
+                r.steps_per_s, r.other_cpu_cores
+            );
+            rounds.push(json!({
+                "mode": mode.to_string(),
+                "trial": i,
+                "mcp_steps_per_s": t.steps_per_s,
+                "mcp_other_cpu_cores": t.other_cpu_cores,
+                "torch_steps_per_s": r.steps_per_s,
+                "torch_other_cpu_cores": r.other_cpu_cores,
+            }));
+            if i == 0 {
+                fields.insert("torch_info".into(), r.info.clone());
+            }
+            ours.push(t.steps_per_s);
+            theirs.push(r.steps_per_s);
+        }
+        let (m, p) = (median(ours), median(theirs));
+        let key = mode.to_ascii_lowercase();
+        println!(
+            "mode {mode}: ours {m:.3} steps/s, PyTorch {p:.3} steps/s, ratio {:.3}",
+            m / p
+        );
+        fields.insert(format!("mcp_mode_{key}_steps_per_s"), json!(m));
+        fields.insert(format!("torch_mode_{key}_steps_per_s"), json!(p));
+        fields.insert(format!("ratio_{key}"), json!(m / p));
+    }
+    fields.insert("torch_threads".into(), json!(threads));
+    fields.insert("trial_seconds".into(), json!(a.trial_seconds));
+    fields.insert("side_by_side_trials".into(), Value::Array(rounds));
+    Ok(())
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
+}
+
+struct Trial {
+    steps_per_s: f64,
+    /// CPU used by other processes during the trial, in cores (0: the machine was quiet).
+    other_cpu_cores: f64,
+    info: Value,
+}
+
+/// Busy CPU seconds of the whole machine and of this process, from /proc (in USER_HZ, which
+/// Linux fixes at 100 for both files).
+fn cpu_seconds() -> (f64, f64) {
+    let ticks = |fields: &[&str]| -> f64 {
+        fields
+            .iter()
+            .filter_map(|v| v.parse::<f64>().ok())
+            .sum::<f64>()
+            / 100.0
+    };
+    let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let cpu: Vec<&str> = stat
+        .lines()
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .collect();
+    // user nice system idle iowait irq softirq steal: busy = all but idle and iowait.
+    let busy = if cpu.len() > 8 {
+        ticks(&[cpu[1], cpu[2], cpu[3], cpu[6], cpu[7]])
+    } else {
+        0.0
+    };
+    let own = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the ")" of the command name: utime and stime are the 12th and 13th.
+    let after: Vec<&str> = own
+        .rsplit_once(')')
+        .map_or("", |(_, rest)| rest)
+        .split_whitespace()
+        .collect();
+    let own = if after.len() > 12 {
+        ticks(&[after[11], after[12]])
+    } else {
+        0.0
+    };
+    (busy, own)
+}
+
+fn our_trial(mcp: &mut Mcp, block: u64, secs: f64) -> Result<Trial> {
+    let (busy0, own0) = cpu_seconds();
+    let t = Instant::now();
+    let mut steps = 0u64;
+    while steps == 0 || t.elapsed().as_secs_f64() < secs {
+        for _ in 0..block {
+            mcp.train_step()?;
+        }
+        steps += block;
+    }
+    let el = t.elapsed().as_secs_f64();
+    let (busy1, own1) = cpu_seconds();
+    Ok(Trial {
+        steps_per_s: steps as f64 / el,
+        other_cpu_cores: (((busy1 - busy0) - (own1 - own0)) / el).max(0.0),
+        info: Value::Null,
+    })
+}
+
+/// One trial of the reference: `PY --threads T --modes M --trials 1 --trial-seconds S`.
+fn torch_trial(
+    a: &BenchLearnerArgs,
+    script: &std::path::Path,
+    mode: char,
+    threads: usize,
+) -> Result<Trial> {
+    let out = std::env::temp_dir().join(format!("mcp-torch-ref-{}.json", std::process::id()));
+    let status = std::process::Command::new(&a.torch_python)
+        .arg(script)
+        .args(["--threads", &threads.to_string()])
+        .args(["--modes", &mode.to_string()])
+        .args(["--trials", "1"])
+        .args(["--trial-seconds", &a.trial_seconds.to_string()])
+        .arg("--json")
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .status()
+        .with_context(|| format!("starting {} {}", a.torch_python.display(), script.display()))?;
+    anyhow::ensure!(
+        status.success(),
+        "{} {} --modes {mode} failed ({status})",
+        a.torch_python.display(),
+        script.display()
+    );
+    let text =
+        std::fs::read_to_string(&out).with_context(|| format!("reading {}", out.display()))?;
+    let _ = std::fs::remove_file(&out);
+    let v: Value = serde_json::from_str(&text).context("the reference's JSON")?;
+    let r = &v["modes"][mode.to_string()];
+    Ok(Trial {
+        steps_per_s: r["median_steps_per_s"]
+            .as_f64()
+            .context("no median_steps_per_s in the reference's JSON")?,
+        other_cpu_cores: r["max_other_cpu_cores"].as_f64().unwrap_or(f64::NAN),
+        info: v["info"].clone(),
+    })
 }

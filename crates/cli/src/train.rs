@@ -213,7 +213,8 @@ pub fn train(a: TrainArgs) -> Result<()> {
         resume: a.resume,
         stop_after: a.stop_after,
     };
-    match mcp_learner_node::run(&spec, control)? {
+    // The gradient steps run inside the learner's thread pool (mcp_learner::threads).
+    match mcp_learner::threads::in_pool(|| mcp_learner_node::run(&spec, control))?? {
         Outcome::Done { .. } => {}
         Outcome::Interrupted { step } => println!(
             "interrupted at step {step}: checkpoint saved; continue with the same command and --resume"

@@ -8,6 +8,9 @@ pub enum LearnerError {
     /// The compute device cannot be used (not built in, unknown, or not on this machine).
     #[error("{0}")]
     Device(String),
+    /// The learner's thread pool cannot be started.
+    #[error("cannot start the learner's threads: {0}")]
+    Threads(String),
     #[error("dataset cannot be used for training: {0}")]
     Data(String),
     /// Training produced NaN or ±inf; the last good checkpoint is untouched.

@@ -48,6 +48,7 @@ pub mod rollout;
 pub mod sac;
 pub mod snapshot;
 pub mod streams;
+pub mod threads;
 pub mod trainer;
 
 pub use appo::Appo;

@@ -35,7 +35,7 @@ impl Mcp {
             (PolicyGrad::Reparam, Planner::Value) => {
                 self.value_planner_objective(s.clone(), first.action.clone())
             }
-            (PolicyGrad::Reinforce, _) => self.reinforce_objective(s.clone(), l),
+            (PolicyGrad::Reinforce, _) => self.reinforce_objective(s.clone(), &first, l),
         };
 
         // λb·mean‖a' − a‖²: TD3-BC-style behaviour cloning towards the dataset action.
@@ -120,30 +120,43 @@ impl Mcp {
 
     /// The authors' REINFORCE variant: l-step rollouts with each row's elite mean (no gradient
     /// into the models), standardised returns-to-go as the advantage of log π(a_k|s_k).
-    fn reinforce_objective(&mut self, s0: Tensor<2>, l: usize) -> (Tensor<1>, f64) {
+    ///
+    /// π is run once per rollout state, with its graph: a_k is drawn from those outputs'
+    /// values, and log π(a_k|s_k) is taken of the same outputs. At s_0 they are `first`'s,
+    /// the pass the BC and KL terms use, so one backward serves all three.
+    fn reinforce_objective(
+        &mut self,
+        s0: Tensor<2>,
+        first: &PolicySample,
+        l: usize,
+    ) -> (Tensor<1>, f64) {
         let b = s0.dims()[0];
         let a_dim = self.data.act_dim;
         let dev = self.device.clone();
         let inner = dev.clone().inner();
-        let pi = self.policy.valid();
         let (r, p, scale) = (
             &self.frozen_inner.reward,
             &self.frozen_inner.dynamics,
             &self.scale_inner,
         );
         let mut s = s0.inner();
-        let (mut states, mut us, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut dists, mut us, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
         for k in 0..l {
-            let sample = pi.sample(
-                s.clone(),
-                tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &inner),
-            );
-            rewards.push(reward_of(r, s.clone(), sample.action.clone()));
-            states.push(s.clone());
-            us.push(sample.u);
+            let (mean, log_std) = if k == 0 {
+                (first.mean.clone(), first.log_std.clone())
+            } else {
+                self.policy.forward(Tensor::from_inner(s.clone()))
+            };
+            // a_k = tanh(u), u = μ + σ·ε from the values of π's outputs (no gradient path).
+            let eps = tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &inner);
+            let u = mean.clone().inner() + log_std.clone().inner().exp() * eps;
+            let action = burn::tensor::activation::tanh(u.clone());
+            rewards.push(reward_of(r, s.clone(), action.clone()));
+            dists.push((mean, log_std));
+            us.push(u);
             if k + 1 < l {
                 let assign = EliteAssignment::random(b, p.members(), &mut self.rng, &inner);
-                s = model_step(p, scale, s, sample.action, &assign, None);
+                s = model_step(p, scale, s, action, &assign, None);
             }
         }
         // Returns-to-go G_k = Σ_{j≥k} r_j, standardised over the batch and k.
@@ -153,13 +166,12 @@ impl Mcp {
         let (var, mean) = rtg.clone().reshape([b * l]).var_mean(0);
         let adv = (rtg - mean.unsqueeze_dim(0)) / var.sqrt().add_scalar(1e-6).unsqueeze_dim(0);
         let mut objective = Tensor::<1>::zeros([1], &dev);
-        for k in 0..l {
-            let (mean, log_std) = self.policy.forward(Tensor::from_inner(states[k].clone()));
+        for (k, ((mean, log_std), u)) in dists.into_iter().zip(us).enumerate() {
             let sample = PolicySample {
                 action: Tensor::zeros([b, a_dim], &dev),
                 mean,
                 log_std,
-                u: Tensor::from_inner(us[k].clone()),
+                u: Tensor::from_inner(u),
             };
             let adv_k = Tensor::<1>::from_inner(adv.clone().slice([0..b, k..k + 1]).reshape([b]));
             objective = objective - (sample.log_prob() * adv_k).mean().div_scalar(l as f64);

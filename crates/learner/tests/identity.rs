@@ -2,12 +2,15 @@
 //! algorithm trains 30 steps on a fixed synthetic problem, and the FNV-1a digest of its
 //! snapshot's weights is compared with the digests committed in `golden/digests.json`.
 //!
-//! Those digests were computed by the code before the learner-node restructuring (commit
-//! 21227c6, this file added to it) and re-checked after it. Float results depend on the
-//! matrix kernels `gemm` picks at run time, so digests are recorded per CPU class (`x86-v4`:
-//! AVX-512; `x86-v3`: AVX2 + FMA; `other`). On a class with no entry the run-to-run check
-//! still holds and the test says how to record one: `MCP_BLESS=1 cargo test --release -p
-//! mcp-learner --test identity` — only from code whose numerics are known to be right.
+//! Those digests were first computed by the code before the learner-node restructuring
+//! (commit 21227c6, this file added to it) and re-checked after it. They were recorded anew
+//! when the CPU build switched on gemm's AVX-512 kernels (`x86-v4`) and burn-flex's SIMD and
+//! threads, which round differently, and REINFORCE took log π of the pass it samples from
+//! (the same gradient, summed in another order). Float results depend on the matrix kernels
+//! `gemm` picks at run time, so digests are recorded per CPU class (`x86-v4`: AVX-512;
+//! `x86-v3`: AVX2 + FMA; `other`). On a class with no entry the run-to-run check still holds
+//! and the test says how to record one: `MCP_BLESS=1 cargo test --release -p mcp-learner
+//! --test identity` — only from code whose numerics are known to be right.
 #![allow(clippy::unwrap_used)]
 
 mod common;
@@ -17,6 +20,7 @@ use mcp_learner::data::TrainData;
 use mcp_learner::device::training_device;
 use mcp_learner::progress::Quiet;
 use mcp_learner::snapshot::make_snapshot;
+use mcp_learner::threads::in_pool_of;
 use mcp_learner::{Mcp, Trainer, pretrain};
 use mcp_proto::keys::Id;
 use rand::{Rng, SeedableRng};
@@ -62,9 +66,9 @@ fn data() -> TrainData {
     TrainData::new(&data, &prefs).unwrap()
 }
 
-/// Every algorithm at a test's size, resolved as a run resolves its config.
-fn config(algorithm: &str) -> LearnerConfig {
-    let sets: Vec<String> = [
+/// Every algorithm at a test's size, resolved as a run resolves its config, then `extra`.
+fn config(algorithm: &str, extra: &[&str]) -> LearnerConfig {
+    let mut sets: Vec<String> = [
         "seed=7",
         "mcp.steps=30",
         "iql.steps=30",
@@ -90,6 +94,7 @@ fn config(algorithm: &str) -> LearnerConfig {
     ]
     .map(String::from)
     .to_vec();
+    sets.extend(extra.iter().map(|s| s.to_string()));
     LearnerConfig::resolve("drawer-open", Some(algorithm), None, &sets).unwrap()
 }
 
@@ -103,7 +108,11 @@ fn fnv(bytes: &[u8]) -> String {
 
 /// The digest of the weights of `algorithm`'s snapshot after [`STEPS`] steps.
 fn digest(algorithm: &str, data: &TrainData) -> String {
-    let cfg = config(algorithm);
+    digest_with(algorithm, data, &[])
+}
+
+fn digest_with(algorithm: &str, data: &TrainData, extra: &[&str]) -> String {
+    let cfg = config(algorithm, extra);
     let dev = training_device();
     let mut trainer: Box<dyn Trainer> = match algorithm {
         "mcp" | "mcp-value" => {
@@ -147,7 +156,7 @@ fn cpu_class() -> &'static str {
 }
 
 #[test]
-fn the_same_seed_gives_the_snapshots_of_the_code_before_the_restructuring() {
+fn the_same_seed_gives_the_recorded_snapshots() {
     let data = data();
     let digests: BTreeMap<String, String> = ALGORITHMS
         .iter()
@@ -183,5 +192,20 @@ fn the_same_seed_gives_the_snapshots_of_the_code_before_the_restructuring() {
             "no recorded digests for CPU class {class} in {}: run-to-run identity checked only",
             path.display()
         ),
+    }
+}
+
+/// Snapshots do not depend on the learner's thread count: P̂'s 7 members fitted one per
+/// thread (burn-flex's batch-parallel matmul, above its 128³ total) and 256-wide policy layers
+/// on a 256-row batch (gemm's own tiling over threads, above 192³ per matrix) give the same
+/// bytes on 1 thread as on 2.
+#[test]
+fn one_and_two_threads_give_the_same_snapshot() {
+    let data = data();
+    let wide = ["mcp.batch=256", "mcp.policy_hidden=[256, 256]"];
+    for a in ["mcp", "mcp-value"] {
+        let one = in_pool_of(Some(1), || digest_with(a, &data, &wide)).unwrap();
+        let two = in_pool_of(Some(2), || digest_with(a, &data, &wide)).unwrap();
+        assert_eq!(one, two, "{a}: 1 and 2 threads differ");
     }
 }
