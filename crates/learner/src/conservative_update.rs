@@ -22,6 +22,10 @@ use std::collections::BTreeMap;
 
 const LN_2PI: f64 = 1.837_877_066_409_345_5;
 
+/// |R_r(σ¹) − R_r(σ⁰) − (R_r̂(σ¹) − R_r̂(σ⁰))| below this counts as a tie (no gradient): a
+/// 25-step sum of rewards in [−1, 1] carries rounding of about 1e-6.
+const E1_TIE: f32 = 1e-5;
+
 impl Mcp {
     /// One conservative step on (r, P); returns the terms as they were before the step.
     pub fn conservative_model_update(&mut self) -> Result<BTreeMap<String, f64>> {
@@ -153,9 +157,17 @@ impl Mcp {
             .zip(seg_hat(&seg0))
             .map(|(x, y)| x - y)
             .collect();
-        (diff - Tensor::<1>::from_floats(hat_diff.as_slice(), &dev))
-            .abs()
-            .mean()
+        let gap = diff - Tensor::<1>::from_floats(hat_diff.as_slice(), &dev);
+        // |gap| with no gradient where the gap is within rounding of 0 (`E1_TIE`): at the
+        // first update r = r̂, and whether r̂'s table and r's forward agree to the last bit
+        // depends on the matrix kernels. sign(±1e-7) = ±1 made that update push r a full
+        // Adam step in a random direction per pair; sign(0) = 0 leaves it to the other terms.
+        let sign = gap
+            .clone()
+            .inner()
+            .sign()
+            .mask_fill(gap.clone().inner().abs().lower_elem(E1_TIE), 0.0);
+        (gap * Tensor::from_inner(sign)).mean()
     }
 
     /// E2(P; D) = mean over a batch of dataset (s, a) of the divergence between P(·|s, a) and

@@ -243,6 +243,13 @@ impl Mcp {
         &self.hat
     }
 
+    /// r̂(s_i, a_i) of every dataset transition, as E1 reads it. Tests shift it by
+    /// rounding-sized amounts, as other matrix kernels would.
+    #[doc(hidden)]
+    pub fn reward_hat_table_mut(&mut self) -> &mut [f32] {
+        &mut self.reward_hat_table
+    }
+
     /// The trainable (r, P) of step 4(a) as they stand.
     pub fn trained_models(&self) -> &Models {
         &self.models

@@ -265,6 +265,34 @@ fn model_deviation_terms_are_zero_at_initialisation_and_a_conservative_step_lowe
     assert!(later["e1"] > 0.0 && later["e2"] > 0.0, "{later:?}");
 }
 
+/// At the first update r = r̂, so E1 sits at its kink: whatever the matrix kernels' rounding
+/// between r̂'s table and r's forward (here a shift of the table by ±1e-7 relative), it must
+/// not move r there (λ1 = 1 and λ1 = 0 give the same first step).
+#[test]
+fn e1_does_not_act_on_the_first_conservative_update() {
+    let (cfg, data, hat) = trained(5);
+    let after_one = |lambda1: f64| {
+        let mut c = cfg.clone();
+        c.mcp.lambda1 = lambda1;
+        let mut mcp = Mcp::new(c, data.clone(), hat.clone(), training_device()).unwrap();
+        for (i, v) in mcp.reward_hat_table_mut().iter_mut().enumerate() {
+            let sign = if i % 3 == 0 { 1.0 } else { -1.0 };
+            *v += sign * 1e-7 * (1.0 + v.abs());
+        }
+        mcp.conservative_model_update().unwrap();
+        mcp.conservative_model_update().unwrap()
+    };
+    let (with, without) = (after_one(1.0), after_one(0.0));
+    for term in ["e1", "e2", "r_eval", "r_sub"] {
+        assert!(
+            (with[term] - without[term]).abs() < 1e-6,
+            "{term} after one update: {} with E1, {} without",
+            with[term],
+            without[term]
+        );
+    }
+}
+
 #[test]
 fn policy_update_raises_the_model_return_and_lambda_b_keeps_actions_near_the_data() {
     let (cfg, data, hat) = trained(6);
