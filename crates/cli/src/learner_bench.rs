@@ -16,6 +16,8 @@ use serde_json::{Map, Value, json};
 use std::path::PathBuf;
 use std::time::Instant;
 
+use crate::bench::median;
+
 #[derive(Args, Debug)]
 pub struct BenchLearnerArgs {
     #[arg(long)]
@@ -293,18 +295,6 @@ fn side_by_side(
     fields.insert("trial_seconds".into(), json!(a.trial_seconds));
     fields.insert("side_by_side_trials".into(), Value::Array(rounds));
     Ok(())
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n == 0 {
-        f64::NAN
-    } else if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
 }
 
 struct Trial {
