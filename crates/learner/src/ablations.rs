@@ -4,7 +4,7 @@
 //! (`mcp.lambda1 = 0`), no E2 (`mcp.lambda2 = 0`), no relative performance
 //! (`mcp.relative = false`, in `conservative_update`).
 
-use crate::data::{normals, sample_indices};
+use crate::data::{normal_tensor, sample_indices};
 use crate::error::{Result, finite};
 use crate::mcp::Mcp;
 use crate::nets::{EnsMlp, scalar, tensor2};
@@ -66,7 +66,7 @@ impl Mcp {
             .valid()
             .sample(
                 s2.clone(),
-                tensor2(normals(b * a, &mut self.rng), b, a, &inner),
+                normal_tensor(b, a, &mut self.rng, &inner),
             )
             .action;
         let Some(critic) = self.critic.as_mut() else {

@@ -35,10 +35,10 @@
 //! (ARCHITECTURE.md, departures).
 
 use crate::config::{AppoActor, LearnerConfig};
-use crate::data::{TrainData, normals, sample_indices};
+use crate::data::{TrainData, normal_tensor, sample_indices};
 use crate::error::{LearnerError, Result, finite};
 use crate::iql::{Batch, discounted_next_value};
-use crate::nets::{EnsMlp, Policy, PolicyHead, scalar, tensor2, to_vec};
+use crate::nets::{EnsMlp, Policy, PolicyHead, scalar, to_vec};
 use crate::optim::{adam, normalised_ascent, soft_update};
 use crate::reward_mle::soft_bce;
 use crate::sac::Temperature;
@@ -187,12 +187,6 @@ impl Appo {
         q.forward(sa.unsqueeze_dim(0)).reshape([n])
     }
 
-    /// Standard normals `[B, A]` from the loop's stream, on `device`.
-    fn noise(&mut self, b: usize, device: &Device) -> Tensor<2> {
-        let a = self.data.act_dim;
-        tensor2(normals(b * a, &mut self.rng), b, a, device)
-    }
-
     /// (s, π(s)) of a batch's states, π detached, on the inference device: the Gaussian
     /// actor's one sample ã ~ π(·|s) per state, the deterministic actor's tanh(μ(s)).
     fn policy_pairs(&mut self, batch: &Batch) -> Tensor<2> {
@@ -201,7 +195,8 @@ impl Appo {
         let a = match self.cfg.appo.actor {
             AppoActor::Deterministic => pi.mean_action(s.clone()),
             AppoActor::Gaussian => {
-                let eps = self.noise(batch.len, &self.device.clone().inner());
+                let dev = self.device.clone().inner();
+                let eps = normal_tensor(batch.len, self.data.act_dim, &mut self.rng, &dev);
                 pi.act(s.clone(), eps)
             }
         };
@@ -336,7 +331,7 @@ impl Appo {
         batch: &Batch,
         warm: bool,
     ) -> Result<(Tensor<1>, BTreeMap<String, f64>)> {
-        let eps = self.noise(batch.len, &self.device.clone());
+        let eps = normal_tensor(batch.len, self.data.act_dim, &mut self.rng, &self.device);
         let sample = self.policy.sample(batch.s.clone(), eps);
         let log_prob = sample.log_prob();
         let alpha_loss = self
@@ -366,7 +361,8 @@ impl Appo {
             };
             bonus + ascent
         };
-        let mean = self.policy.valid().mean_action(batch.s.clone().inner());
+        // ‖tanh(μ(s)) − a‖², of the μ this step's sample was drawn around.
+        let mean = burn::tensor::activation::tanh(sample.mean.inner());
         let mse = scalar((mean - batch.a.clone().inner()).powi_scalar(2).mean());
         Ok((
             loss,

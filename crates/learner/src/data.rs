@@ -261,6 +261,17 @@ pub fn normals(k: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
     out
 }
 
+/// A `[rows, cols]` tensor of standard normals from `rng` ([`normals`], row-major) on
+/// `device`: the noise of every reparameterised sample and model step.
+pub fn normal_tensor(
+    rows: usize,
+    cols: usize,
+    rng: &mut ChaCha8Rng,
+    device: &burn::tensor::Device,
+) -> burn::tensor::Tensor<2> {
+    crate::nets::tensor2(normals(rows * cols, rng), rows, cols, device)
+}
+
 /// A random permutation of `0..n`.
 pub fn permutation(n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
     let mut p: Vec<usize> = (0..n).collect();

@@ -7,7 +7,7 @@
 //! loss = −Q̃.mean()/mean|Q̃| + λb·mean‖a' − a‖² + β_KL·KL(π(·|s) ‖ π_old(·|s))
 
 use crate::config::{Planner, PolicyGrad};
-use crate::data::{normals, sample_indices};
+use crate::data::{normal_tensor, sample_indices};
 use crate::error::{Result, finite};
 use crate::mcp::Mcp;
 use crate::nets::{PolicySample, gaussian_kl, scalar, tensor2};
@@ -97,7 +97,7 @@ impl Mcp {
         let a_data = tensor2(self.data.gather_act(&idx), b, a, &dev);
         let first = self.policy.sample(
             s.clone(),
-            tensor2(normals(b * a, &mut self.rng), b, a, &dev),
+            normal_tensor(b, a, &mut self.rng, &dev),
         );
         (s, a_data, first)
     }
@@ -148,7 +148,7 @@ impl Mcp {
                 self.policy.forward(Tensor::from_inner(s.clone()))
             };
             // a_k = tanh(u), u = μ + σ·ε from the values of π's outputs (no gradient path).
-            let eps = tensor2(normals(b * a_dim, &mut self.rng), b, a_dim, &inner);
+            let eps = normal_tensor(b, a_dim, &mut self.rng, &inner);
             let u = mean.clone().inner() + log_std.clone().inner().exp() * eps;
             let action = burn::tensor::activation::tanh(u.clone());
             rewards.push(reward_of(r, s.clone(), action.clone()));

@@ -1,7 +1,7 @@
 //! Model rollouts shared by steps 3(a) and 3(b): one transition under the dynamics ensemble
 //! with a random elite per row, and the ensemble-mean reward of (s, a) rows.
 
-use crate::data::{TrainData, normals, permutation};
+use crate::data::{TrainData, normal_tensor, permutation};
 use crate::dynamics_model::Dynamics;
 use crate::nets::{Policy, RewardEnsemble, int_tensor, tensor2};
 use burn::tensor::{Device, Int, Tensor};
@@ -108,7 +108,7 @@ pub fn step_noise(
     device: &Device,
 ) -> Tensor<2> {
     let rows = assign.members * assign.group;
-    tensor2(normals(rows * d, rng), rows, d, device)
+    normal_tensor(rows, d, rng, device)
 }
 
 /// Ensemble-mean r(s, a) of rows → `[B]`.
@@ -141,7 +141,7 @@ pub fn rollout_return(
             Some(a) => a,
             None => {
                 policy
-                    .sample(s.clone(), tensor2(normals(b * a_dim, rng), b, a_dim, &dev))
+                    .sample(s.clone(), normal_tensor(b, a_dim, rng, &dev))
                     .action
             }
         };

@@ -16,7 +16,7 @@
 //! so a run that is stopped and resumed makes the same updates as one that is not.
 
 use crate::config::SacConfig;
-use crate::data::{normals, sample_indices};
+use crate::data::{normal_tensor, sample_indices};
 use crate::error::{LearnerError, Result, finite};
 use crate::io::{RngState, load_module, load_optim, module_bytes, optim_bytes};
 use crate::nets::{Activation, EnsMlp, Policy, PolicyHead, param, scalar, tensor2, to_vec};
@@ -293,7 +293,7 @@ impl Sac {
         let eps = if deterministic {
             Tensor::zeros([n, self.act_dim], &inner)
         } else {
-            tensor2(normals(n * self.act_dim, rng), n, self.act_dim, &inner)
+            normal_tensor(n, self.act_dim, rng, &inner)
         };
         to_vec(pi.act(s, eps))
     }
@@ -338,12 +338,7 @@ impl Sac {
         let alpha = self.alpha();
         let next = self.policy.valid().sample(
             batch.s2.clone(),
-            tensor2(
-                normals(b * self.act_dim, &mut self.rng),
-                b,
-                self.act_dim,
-                &inner,
-            ),
+            normal_tensor(b, self.act_dim, &mut self.rng, &inner),
         );
         let next_log_prob = next.log_prob();
         let soft_q = Self::min_q(&self.q_target, batch.s2.clone(), next.action)
@@ -375,12 +370,7 @@ impl Sac {
         let alpha = self.alpha();
         let sample = self.policy.sample(
             batch.s.clone(),
-            tensor2(
-                normals(b * self.act_dim, &mut self.rng),
-                b,
-                self.act_dim,
-                &self.device,
-            ),
+            normal_tensor(b, self.act_dim, &mut self.rng, &self.device),
         );
         let log_prob = sample.log_prob();
         let q = Self::min_q(&self.q, batch.s.clone(), sample.action);
