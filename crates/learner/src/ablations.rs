@@ -64,10 +64,7 @@ impl Mcp {
         let a2 = self
             .policy
             .valid()
-            .sample(
-                s2.clone(),
-                normal_tensor(b, a, &mut self.rng, &inner),
-            )
+            .sample(s2.clone(), normal_tensor(b, a, &mut self.rng, &inner))
             .action;
         let Some(critic) = self.critic.as_mut() else {
             return Ok(BTreeMap::new());

@@ -95,10 +95,9 @@ impl Mcp {
         let idx = sample_indices(self.data.n, b, &mut self.rng);
         let s = tensor2(self.data.gather_obs(&idx), b, d, &dev);
         let a_data = tensor2(self.data.gather_act(&idx), b, a, &dev);
-        let first = self.policy.sample(
-            s.clone(),
-            normal_tensor(b, a, &mut self.rng, &dev),
-        );
+        let first = self
+            .policy
+            .sample(s.clone(), normal_tensor(b, a, &mut self.rng, &dev));
         (s, a_data, first)
     }
 
