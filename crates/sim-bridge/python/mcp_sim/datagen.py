@@ -209,7 +209,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--noise-max", type=float, default=1.0, help="expert noise std at the start")
     ap.add_argument("--noise-min", type=float, default=0.1, help="expert noise std at the end")
-    ap.add_argument("--stop-range", type=int, nargs=2, metavar=("LO", "HI"), help="steps at which stop-short episodes halt, uniform in [LO, HI) (default: 10 120)")
+    ap.add_argument("--stop-range", type=int, nargs=2, metavar=("LO", "HI"), help="steps at which stop-short episodes halt, uniform in [LO, HI) (default: the task's TASK_STOP_RANGE entry, else 10 120)")
     ap.add_argument("--mode-weights", nargs="*", metavar="MODE=W", help=f"override mode weights (modes: {', '.join(MODES)})")
     args = ap.parse_args(argv)
     if args.episodes < 1:
