@@ -57,8 +57,8 @@ fn every_baseline_trains_resumes_and_evaluates_through_the_cli() {
         }
         let pre = std::fs::read_to_string(r.join("pretrain.json")).unwrap();
         assert!(pre.contains(&format!("\"algorithm\": \"{alg}\"")), "{pre}");
-        // MR and PT fit a reward model, DPPO its preference predictor.
-        let reward_model = matches!(alg, "mr" | "pt" | "dppo");
+        // MR, PT and APPO fit a reward model, DPPO its preference predictor.
+        let reward_model = matches!(alg, "mr" | "pt" | "dppo" | "appo");
         assert_eq!(
             !pre.contains("\"reward_model\": null"),
             reward_model,
@@ -66,8 +66,9 @@ fn every_baseline_trains_resumes_and_evaluates_through_the_cli() {
         );
     }
 
-    // Stopped at step 20 and resumed (the checkpoint holds the relabelled rewards, or DPPO's
-    // scored windows): the same final weights as the uninterrupted run, nothing refitted.
+    // Stopped at step 20 and resumed (the checkpoint holds the relabelled rewards, DPPO's
+    // scored windows or APPO's r̂): the same final weights as the uninterrupted run, nothing
+    // refitted.
     for (alg, fit) in [
         ("mr", "reward MLE done"),
         ("dppo", "preference transformer done"),
@@ -129,8 +130,8 @@ fn every_baseline_trains_resumes_and_evaluates_through_the_cli() {
         e["episode_lengths"], e["stochastic_episode_lengths"],
         "dppo: {e}"
     );
-    // APPO's policy player is ATAC's tanh-Gaussian by default: its snapshot says so, and its
-    // evaluation samples it beside the mean action.
+    // APPO's policy player is a tanh-Gaussian: its snapshot says so, and its evaluation
+    // samples it beside the mean action.
     let (head, e) = head_and_eval("appo");
     assert_eq!(head, mcp_proto::msg::PolicyHead::TanhGaussian);
     assert!(

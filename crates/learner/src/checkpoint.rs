@@ -632,19 +632,22 @@ impl crate::dppo::Dppo {
 struct AppoCheckpointFile {
     loop_state: LoopState,
     nets: QvPiBytes,
-    /// The Gaussian actor's temperature and its optimiser.
+    /// The policy player's temperature and its optimiser.
     temperature: Vec<u8>,
     alpha_optim: Vec<u8>,
+    /// r̂ per transition, so that a resumed run does not refit its reward model.
+    reward: Vec<f32>,
 }
 
 impl crate::appo::Appo {
-    /// Write the loop state atomically: both players and their optimisers.
+    /// Write the loop state atomically: both players, their optimisers and r̂.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
         let file = AppoCheckpointFile {
             loop_state: LoopState::new(&self.cfg, self.data.fingerprint, self.step, &self.rng),
             nets: capture_qvpi!(self),
             temperature: module_bytes(&self.temperature)?,
             alpha_optim: optim_bytes(&self.alpha_optim)?,
+            reward: self.reward.clone(),
         };
         write_file(&file, path)
     }
@@ -661,7 +664,7 @@ impl crate::appo::Appo {
                 f.loop_state.header()
             })?;
         same_config(&file.loop_state.config, &cfg, path)?;
-        let mut t = crate::appo::Appo::new(cfg, data, device.clone())?;
+        let mut t = crate::appo::Appo::new(cfg, data, file.reward, device.clone())?;
         restore_qvpi!(t, file.nets, device, path);
         t.temperature = load_module(t.temperature.clone(), &file.temperature, "temperature")?;
         t.alpha_optim = load_optim(t.alpha_optim, &file.alpha_optim, path)?;

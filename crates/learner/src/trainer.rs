@@ -1,7 +1,7 @@
 //! What the learner node drives, whichever algorithm runs: one gradient step at a time, the
 //! policy to snapshot, and a checkpoint to resume from.
 
-use crate::appo::Appo;
+use crate::appo::{self, Appo};
 use crate::config::{Algorithm, LearnerConfig};
 use crate::data::TrainData;
 use crate::dppo::{self, Dppo};
@@ -35,9 +35,8 @@ pub trait Trainer {
 }
 
 /// A fresh run of a baseline (every algorithm but MCP, whose steps 1–2 are cached apart):
-/// what it fits first — MR's and PT's reward model, DPPO's predictor and scores (APPO fits
-/// nothing first) — then its
-/// trainer, with the report of that fit (`None` when nothing was fitted).
+/// what it fits first — MR's, PT's and APPO's reward model, DPPO's predictor and scores —
+/// then its trainer, with the report of that fit (`None` when nothing was fitted).
 pub fn baseline(
     cfg: &LearnerConfig,
     data: TrainData,
@@ -53,10 +52,11 @@ pub fn baseline(
             let t = Dppo::new(cfg.clone(), data, scored, device.clone())?;
             Ok((Box::new(t), serde_json::to_value(&report).ok()))
         }
-        Algorithm::Appo => Ok((
-            Box::new(Appo::new(cfg.clone(), data, device.clone())?),
-            None,
-        )),
+        Algorithm::Appo => {
+            let (reward, report) = appo::prepare(cfg, &data, device, progress)?;
+            let t = Appo::new(cfg.clone(), data, reward, device.clone())?;
+            Ok((Box::new(t), serde_json::to_value(&report).ok()))
+        }
         _ => {
             let (objective, report) = iql::objective(cfg, &data, device, progress)?;
             let t = Iql::new(cfg.clone(), data, objective, device.clone())?;
@@ -188,6 +188,6 @@ impl Trainer for Appo {
         Appo::save_checkpoint(self, path)
     }
     fn headline(&self) -> &'static [&'static str] {
-        &["pref_accuracy", "gap", "q_mean", "pi_loss"]
+        &["traj_l1", "gap", "q_mean", "pi_loss"]
     }
 }

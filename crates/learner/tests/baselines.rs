@@ -6,8 +6,8 @@
 mod common;
 
 use mcp_learner::LearnerConfig;
-use mcp_learner::appo::Appo;
-use mcp_learner::config::{Algorithm, AppoActor};
+use mcp_learner::appo::{self, Appo};
+use mcp_learner::config::Algorithm;
 use mcp_learner::data::TrainData;
 use mcp_learner::device::{inference_device, training_device};
 use mcp_learner::dppo::{self, Dppo};
@@ -423,7 +423,10 @@ fn appo_run(
     let dev = training_device();
     let mut t = match from {
         Some(p) => Appo::resume(cfg.clone(), data.clone(), dev, p).unwrap(),
-        None => Appo::new(cfg.clone(), data.clone(), dev).unwrap(),
+        None => {
+            let (reward, _) = appo::prepare(cfg, data, &dev, &mut Quiet).unwrap();
+            Appo::new(cfg.clone(), data.clone(), reward, dev).unwrap()
+        }
     };
     while t.step_count() < steps {
         let m = t.train_step().unwrap();
@@ -445,64 +448,28 @@ fn appo_snapshot(t: &Appo, step: u64) -> mcp_proto::msg::PolicySnapshot {
     .unwrap()
 }
 
-/// What an APPO run with `actor` and `warmstart` steps of warm start earns per step on the
-/// synthetic world after 3k steps must exceed behaviour + `share` × (ideal AWR − behaviour);
-/// asserts its snapshot's head too.
-fn appo_reward(actor: AppoActor, warmstart: u64, head: mcp_proto::msg::PolicyHead, share: f32) {
+#[test]
+fn appo_learns_from_preferences_through_its_adversarial_value() {
     let data = synthetic(60, 300, 1);
     let behaviour = mean(&data.reward);
     let ideal = ideal_awr_reward(&data, 3.0);
-    let mut cfg = config(Algorithm::Appo, 3000);
-    cfg.appo.actor = actor;
-    cfg.appo.warmstart_steps = warmstart;
-    let t = appo_run(&cfg, &data, 3000, None);
+    let t = appo_run(&config(Algorithm::Appo, 3000), &data, 3000, None);
     let snap = appo_snapshot(&t, 3000);
-    assert_eq!(snap.arch.head, head);
+    assert_eq!(snap.arch.head, mcp_proto::msg::PolicyHead::TanhGaussian);
     let got = policy_reward_of(&Actor::from_snapshot(&snap, &inference_device()).unwrap());
-    eprintln!(
-        "Appo ({actor:?}): policy {got:.3} per step, behaviour {behaviour:.3}, ideal AWR {ideal:.3}"
-    );
-    let bar = behaviour + share * (ideal - behaviour);
+    eprintln!("Appo: policy {got:.3} per step, behaviour {behaviour:.3}, ideal AWR {ideal:.3}");
+    // The bar: three quarters of the way from the behaviour to the ideal AWR policy.
+    let bar = behaviour + 0.75 * (ideal - behaviour);
     assert!(
         got > bar,
-        "APPO ({actor:?}) earns {got:.3}, under {bar:.3}; behaviour {behaviour:.3}, ideal AWR \
-         policy {ideal:.3}"
-    );
-}
-
-#[test]
-fn appo_learns_from_preferences_through_its_reparameterised_reward() {
-    // ATAC's actor after a warm start of 500 behaviour-cloning steps: measured 0.378 per step
-    // at 3k (the ideal AWR policy 0.336, the behaviour −0.015); its entropy bonus keeps the
-    // mean action nearer the data than the deterministic actor's, so the bar is three
-    // quarters of the way from the behaviour to the ideal AWR policy.
-    appo_reward(
-        AppoActor::Gaussian,
-        500,
-        mcp_proto::msg::PolicyHead::TanhGaussian,
-        0.75,
-    );
-}
-
-#[test]
-fn appo_with_a_deterministic_actor_learns_too() {
-    // Every action is in the data here, so a policy that climbs Q is not held to the AWR's
-    // mild tilt of the data's actions (the best action earns 1.4): measured 0.912 per step
-    // at 3k with no warm start. Beating the ideal AWR policy is the bar.
-    appo_reward(
-        AppoActor::Deterministic,
-        0,
-        mcp_proto::msg::PolicyHead::TanhDeterministic,
-        1.0,
+        "APPO earns {got:.3}, under {bar:.3}; behaviour {behaviour:.3}, ideal AWR policy {ideal:.3}"
     );
 }
 
 #[test]
 fn a_resumed_appo_run_ends_with_the_weights_of_an_uninterrupted_one() {
     let data = synthetic(20, 50, 2);
-    let mut cfg = config(Algorithm::Appo, 40);
-    // The checkpoint (step 15) falls inside the warm start, and the resumed run leaves it.
-    cfg.appo.warmstart_steps = 20;
+    let cfg = config(Algorithm::Appo, 40);
     let whole = appo_run(&cfg, &data, 40, None);
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("checkpoint.bin");

@@ -14,7 +14,7 @@ mod pt;
 mod reward;
 mod sac;
 
-pub use appo::{AppoActor, AppoConfig};
+pub use appo::AppoConfig;
 pub use dppo::DppoConfig;
 pub use dynamics::{DynamicsConfig, DynamicsKind, FactoredConfig, KnrConfig};
 pub use ipl::IplConfig;
