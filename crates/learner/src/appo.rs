@@ -30,11 +30,11 @@
 use crate::config::LearnerConfig;
 use crate::data::{TrainData, normal_tensor, sample_from, sample_indices};
 use crate::error::{LearnerError, Result, finite};
-use crate::iql::{Batch, discounted_next_value, min_max};
+use crate::iql::{Batch, discounted_next_value, mr_rewards};
 use crate::nets::{EnsMlp, Policy, PolicyHead, scalar};
 use crate::optim::{adam, soft_update};
 use crate::progress::Progress;
-use crate::reward_mle::{RewardReport, reward_mle, reward_table};
+use crate::reward_mle::RewardReport;
 use crate::sac::Temperature;
 use crate::streams::{self, stream};
 use crate::trainer::StepMetrics;
@@ -87,14 +87,7 @@ pub fn prepare(
             "APPO fits its reward model to preferences, and the data has none".into(),
         ));
     }
-    let (model, report) = reward_mle(
-        &cfg.reward,
-        data,
-        &mut stream(cfg.seed, streams::REWARD_MLE),
-        device,
-        progress,
-    )?;
-    Ok((min_max(&reward_table(&model.valid(), data))?, report))
+    mr_rewards(cfg, data, device, progress)
 }
 
 /// The state of an APPO run between gradient steps.

@@ -23,7 +23,7 @@ use crate::nets::{Activation, EnsMlp, Policy, PolicyHead, scalar, tensor2};
 use crate::optim::{adam, soft_update};
 use crate::progress::Progress;
 use crate::pt::train_pt;
-use crate::reward_mle::{reward_mle, reward_table, soft_bce};
+use crate::reward_mle::{RewardReport, reward_mle, reward_table, soft_bce};
 use crate::streams::{self, stream};
 use crate::trainer::StepMetrics;
 use burn::module::Module;
@@ -75,18 +75,8 @@ pub fn objective(
         }
         Algorithm::Oracle => (QObjective::Rewards(min_max(&data.reward)?), None),
         Algorithm::Mr => {
-            let (model, report) = reward_mle(
-                &cfg.reward,
-                data,
-                &mut stream(cfg.seed, streams::REWARD_MLE),
-                device,
-                progress,
-            )?;
-            let r = reward_table(&model.valid(), data);
-            (
-                QObjective::Rewards(min_max(&r)?),
-                serde_json::to_value(&report).ok(),
-            )
+            let (r, report) = mr_rewards(cfg, data, device, progress)?;
+            (QObjective::Rewards(r), serde_json::to_value(&report).ok())
         }
         Algorithm::Pt => {
             let (r, report) = train_pt(
@@ -105,6 +95,25 @@ pub fn objective(
         Algorithm::Ipl => (QObjective::Preferences, None),
         Algorithm::Bc => (QObjective::Clone, None),
     })
+}
+
+/// MR's relabelling: r̂ fitted to the preferences (step 1, the `reward` section's ensemble on
+/// its seed's stream), its ensemble mean per transition, min-max normalised (SPEC §3). APPO
+/// ties its adversary to the same r̂.
+pub fn mr_rewards(
+    cfg: &LearnerConfig,
+    data: &TrainData,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<(Vec<f32>, RewardReport)> {
+    let (model, report) = reward_mle(
+        &cfg.reward,
+        data,
+        &mut stream(cfg.seed, streams::REWARD_MLE),
+        device,
+        progress,
+    )?;
+    Ok((min_max(&reward_table(&model.valid(), data))?, report))
 }
 
 /// IQL's asymmetric squared loss L₂^τ(u) = |τ − 1(u < 0)|·u², averaged; u = Q̄ − V.
