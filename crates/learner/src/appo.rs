@@ -252,15 +252,16 @@ impl Appo {
         let rows: Vec<usize> = TrainData::expand_windows(starts0, l)
             .into_iter()
             .chain(TrainData::expand_windows(starts1, l))
-            .chain(batch.idx.iter().copied())
             .collect();
-        let all = Batch::gather(d, &rows, &self.device);
-        // Q_i and r_i of τ⁰'s steps, τ¹'s, then the batch's, in one pass.
-        let q_all = Self::q_of(&self.q, all.sa.clone());
-        let next_v = discounted_next_value(&self.v, &all, c.gamma);
+        let segments = Batch::gather(d, &rows, &self.device);
+        // Q_i of τ⁰'s steps, τ¹'s, then the batch's, in one pass; V(s') of the segments only.
+        let q_all = Self::q_of(
+            &self.q,
+            Tensor::cat(vec![segments.sa.clone(), batch.sa.clone()], 0),
+        );
+        let next_v = discounted_next_value(&self.v, &segments, c.gamma);
         let m = 2 * n * l;
-        let r_q = q_all.clone().narrow(1, 0, m)
-            - Tensor::from_inner(next_v.narrow(0, 0, m).unsqueeze_dim(0));
+        let r_q = q_all.clone().narrow(1, 0, m) - Tensor::from_inner(next_v.unsqueeze_dim(0));
         let segment = |s: usize| self.reward[s..s + l].iter().sum::<f32>();
         let r_hat_diff: Vec<f32> = starts0
             .iter()
