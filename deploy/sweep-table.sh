@@ -2,6 +2,7 @@
 # Runs one of the paper-table sweeps end to end on this machine and writes its results file:
 #   deploy/sweep-table.sh table3   # λ1/λ2 sensitivity on drawer-open → docs/results/sweep-table3.json
 #   deploy/sweep-table.sh table2   # Oracle/MR/PT/DPPO/IPL/APPO/MCP on the 8 tasks → docs/results/table2.json
+#   deploy/sweep-table.sh budget   # Table 2's algorithms at 10k/20k/40k steps → docs/results/budget.json
 #   deploy/sweep-table.sh fig1a    # MCP, MR against the number of preferences → docs/results/fig1a.json
 #   deploy/sweep-table.sh fig2a    # MCP's ablations on lever-pull-1000 → docs/results/fig2a.json
 #   deploy/sweep-table.sh fig2b    # MCP, MR against label noise on drawer-open → docs/results/fig2b.json
@@ -22,12 +23,12 @@
 # and seeds it has in the whole:
 #   deploy/sweep-table.sh table2 --only task=lever-pull
 # replaces those rows' entries in the results file and keeps the others (`sweep report --merge`).
-# A part of a line or sensitivity layout (fig1a, fig2b, table3, table11) is reported in its
+# A part of a line, budget or sensitivity layout (fig1a, fig2b, budget, table3, table11) is reported in its
 # sweep directory only; `mcp sweep combine` joins the parts' directories for the whole report.
 set -euo pipefail
 source "$(dirname "$0")/env.sh"
 cd "$MCP_ROOT"
-TABLE=${1:?usage: deploy/sweep-table.sh table2|table3|table3-sweep-into|table11|fig1a|fig2a|fig2b|variants|table8 [launch.sh options]}
+TABLE=${1:?usage: deploy/sweep-table.sh table2|budget|table3|table3-sweep-into|table11|fig1a|fig2a|fig2b|variants|table8 [launch.sh options]}
 shift
 case $TABLE in
     table3) SPEC=deploy/sweeps/table3-drawer-open.toml; ID=table3-drawer-open; TASKS="drawer-open"
@@ -35,6 +36,8 @@ case $TABLE in
     table2) SPEC=deploy/sweeps/table2.toml; ID=table2
             TASKS="button-press-topdown box-close sweep button-press-topdown-wall dial-turn sweep-into drawer-open lever-pull"
             OUT=(--comparison-out docs/results/table2.json) ;;
+    budget) SPEC=deploy/sweeps/budget.toml; ID=budget; TASKS="drawer-open lever-pull"
+            OUT=(--budget-out docs/results/budget.json) ;;
     fig1a) SPEC=deploy/sweeps/fig1a.toml; ID=fig1a; TASKS="drawer-open lever-pull"
            OUT=(--lines-out docs/results/fig1a.json --x preferences) ;;
     fig2a) SPEC=deploy/sweeps/fig2a.toml; ID=fig2a; TASKS="lever-pull"
@@ -49,7 +52,7 @@ case $TABLE in
            OUT=(--variants-out docs/results/variants.json) ;;
     table8) SPEC=deploy/sweeps/table8.toml; ID=table8; TASKS="Ant-v5 Humanoid-v5"
            OUT=(--comparison-out docs/results/table8.json) ;;
-    *) echo "unknown table $TABLE (table2, table3, table3-sweep-into, table11, fig1a, fig2a, fig2b, variants, table8)" >&2
+    *) echo "unknown table $TABLE (table2, budget, table3, table3-sweep-into, table11, fig1a, fig2a, fig2b, variants, table8)" >&2
        exit 2 ;;
 esac
 "$MCP_ROOT/deploy/setup.sh"

@@ -85,6 +85,18 @@ enum SweepCommand {
         /// e.g. docs/results/variants.json.
         #[arg(long)]
         variants_out: Option<PathBuf>,
+        /// Also write the budget layout as JSON here: per task and algorithm the score at each
+        /// step count the sweep ran (`mcp.steps` for MCP, `iql.steps` for the baselines), where
+        /// that series has flattened, and per algorithm the budget flat on every task
+        /// (deploy/sweeps/budget.toml → docs/results/budget.json); plus one plot per task,
+        /// `lines-<task>.png` (score against steps, mean ± std band per algorithm).
+        #[arg(long)]
+        budget_out: Option<PathBuf>,
+        /// The budget layout's tolerance: a series has flattened at the smallest step count
+        /// whose mean success every larger one stays within this much of (a fraction: 0.05 =
+        /// 5 points).
+        #[arg(long, default_value_t = 0.05, requires = "budget_out")]
+        tolerance: f64,
         /// The command that produced the sweep, recorded in those JSON files.
         #[arg(long)]
         command: Option<String>,
@@ -171,6 +183,8 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
             lines_out,
             x,
             variants_out,
+            budget_out,
+            tolerance,
             command,
             merge,
         } => report(
@@ -180,6 +194,7 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
                 comparison: comparison_out.as_deref(),
                 lines: lines_out.as_deref().zip(x.as_deref()),
                 variants: variants_out.as_deref(),
+                budget: budget_out.as_deref().map(|b| (b, tolerance)),
             },
             command,
             merge,
@@ -280,29 +295,35 @@ fn combine(out: &Path, parts: &[PathBuf], allow_spec_differences: bool) -> Resul
     Ok(())
 }
 
-/// The gradient-step budget of one family of trials (MCP and its variants, or the baselines)
-/// as their params give it: one number when they agree, the distinct values when they do
-/// not, `null` when no trial of the family is in the sweep or none sets `key`.
-fn budget(state: &mcp_sweep::state::SweepState, mcp_family: bool, key: &str) -> serde_json::Value {
-    let mut seen: Vec<serde_json::Value> = Vec::new();
+/// The gradient steps of each algorithm's trials (`steps` in the results files), as their
+/// learner configs resolve them (`mcp.steps` for MCP and its variants, `iql.steps` for the
+/// baselines, the defaults where a sweep sets neither): per algorithm one number when its
+/// trials agree, the distinct values in order when they do not (a budget sweep).
+fn steps_per_algorithm(state: &mcp_sweep::state::SweepState) -> serde_json::Value {
+    let mut per: std::collections::BTreeMap<String, Vec<u64>> = Default::default();
     for t in state.trials.values() {
         let p = &t.spec.params;
-        let is_mcp = matches!(p.get("algorithm"), Some(ParamValue::Str(a)) if a.starts_with("mcp"))
-            || !p.contains_key("algorithm");
-        if is_mcp != mcp_family {
+        let Ok(cfg) = mcp_sweep::spec::learner_config(p, t.spec.seed) else {
             continue;
-        }
-        if let Some(ParamValue::Int(n)) = p.get(key)
-            && !seen.contains(&json!(n))
-        {
-            seen.push(json!(n));
+        };
+        let alg = match p.get("algorithm") {
+            Some(ParamValue::Str(a)) => a.clone(),
+            _ => cfg.algorithm.name().to_owned(),
+        };
+        let seen = per.entry(alg).or_default();
+        let n = cfg.algorithm.steps(&cfg);
+        if !seen.contains(&n) {
+            seen.push(n);
         }
     }
-    match seen.len() {
-        0 => serde_json::Value::Null,
-        1 => seen.remove(0),
-        _ => json!(seen),
-    }
+    per.into_iter()
+        .map(|(alg, mut v)| {
+            v.sort_unstable();
+            let value = if v.len() == 1 { json!(v[0]) } else { json!(v) };
+            (alg, value)
+        })
+        .collect::<serde_json::Map<_, _>>()
+        .into()
 }
 
 /// The lines of spec `a` missing from `b` (`-`) and of `b` missing from `a` (`+`).
@@ -368,6 +389,8 @@ struct Outputs<'a> {
     /// (file, the field on the x axis).
     lines: Option<(&'a Path, &'a str)>,
     variants: Option<&'a Path>,
+    /// (file, tolerance).
+    budget: Option<(&'a Path, f64)>,
 }
 
 fn report(dir: &Path, outs: Outputs<'_>, command: Option<String>, merge: bool) -> Result<()> {
@@ -397,9 +420,24 @@ fn report(dir: &Path, outs: Outputs<'_>, command: Option<String>, merge: bool) -
                 .map_or(json!(null), |(_, x)| report::lines_json(&results, x)),
         ),
         (outs.variants, false, report::variants_json(&results)),
+        (
+            outs.budget.map(|b| b.0),
+            false,
+            match outs.budget {
+                Some((_, tol)) => report::budget_json(&results, tol)
+                    .context("the budget layout (--budget-out)")?,
+                None => json!(null),
+            },
+        ),
     ];
-    if let Some((_, x)) = outs.lines {
-        for (task, series) in report::line_series(&results, x) {
+    let budgeted = report::with_budget(&results);
+    let line_plots = outs
+        .lines
+        .map(|(_, x)| (&results, x))
+        .into_iter()
+        .chain(outs.budget.map(|_| (&budgeted, report::BUDGET_X)));
+    for (results, x) in line_plots {
+        for (task, series) in report::line_series(results, x) {
             let bands: Vec<Band> = series
                 .into_iter()
                 .map(|(label, points)| Band { label, points })
@@ -415,10 +453,7 @@ fn report(dir: &Path, outs: Outputs<'_>, command: Option<String>, merge: bool) -
         let Some(out) = out else { continue };
         let p = state.progress();
         j["sweep"] = json!(state.sweep.as_str());
-        j["steps"] = json!({
-            "mcp": budget(&state, true, "mcp.steps"),
-            "baselines": budget(&state, false, "iql.steps"),
-        });
+        j["steps"] = steps_per_algorithm(&state);
         j["command"] = json!(command);
         j["score"] = json!(
             "per trial the mean success rate of its last 5 evaluations; mean and (population) std over seeds"

@@ -562,6 +562,105 @@ pub fn lines_json(results: &[ConfigResult], x: &str) -> serde_json::Value {
     json!({ "fixed": fixed_params(results), "x": x, "entries": entries })
 }
 
+/// The x field of the budget layout: each configuration's own gradient-step count, whichever
+/// config key its algorithm reads it from (`mcp.steps` for MCP and its variants, `iql.steps`
+/// for the baselines; [`crate::spec::learner_config`] decides).
+pub const BUDGET_X: &str = "steps";
+
+/// The results with each configuration's step count as the field [`BUDGET_X`] and the two
+/// step keys removed, so that a budget sweep's configurations of one task and algorithm
+/// differ only in [`BUDGET_X`] and [`line_series`] can draw score against budget.
+pub fn with_budget(results: &[ConfigResult]) -> Vec<ConfigResult> {
+    results
+        .iter()
+        .map(|c| {
+            let mut c = c.clone();
+            let steps = crate::spec::learner_config(&c.params, 0)
+                .map(|cfg| cfg.algorithm.steps(&cfg))
+                .ok();
+            c.params.remove("mcp.steps");
+            c.params.remove("iql.steps");
+            if let Some(n) = steps {
+                c.params.insert(BUDGET_X.into(), ParamValue::Int(n as i64));
+            }
+            c
+        })
+        .collect()
+}
+
+/// Where a score-against-budget series has flattened: the smallest budget whose mean score
+/// every larger budget of the series stays within `tolerance` of. A budget counts only when
+/// at least one larger budget confirms it, so the largest never does: `None` means the
+/// series is still moving by more than `tolerance` at its last step (or has one point).
+/// `points` are (budget, mean, std), sorted by budget, as [`line_series`] gives them.
+pub fn flattened_at(points: &[(f64, f64, f64)], tolerance: f64) -> Option<f64> {
+    (0..points.len().saturating_sub(1))
+        .find(|&i| {
+            points[i + 1..]
+                .iter()
+                .all(|p| (p.1 - points[i].1).abs() <= tolerance)
+        })
+        .map(|i| points[i].0)
+}
+
+/// The budget layout as JSON: per task and algorithm, the score (mean ± std over seeds,
+/// deterministic) at each budget the sweep ran and where that series flattened
+/// ([`flattened_at`]); per algorithm, the budget that is flat on every task
+/// (`budget`: the largest of the tasks' `flattened_at`, `null` when any task's series is
+/// still moving), which is what the Table 2 sweep should give it.
+pub fn budget_json(
+    results: &[ConfigResult],
+    tolerance: f64,
+) -> Result<serde_json::Value, LayoutError> {
+    let results = with_budget(results);
+    // A series is one task and algorithm against steps: anything else that varies would put
+    // two configurations on one point.
+    for (i, a) in results.iter().enumerate() {
+        let key = |c: &ConfigResult| ["task", "algorithm", BUDGET_X].map(|f| text(&c.params, f));
+        if results[..i].iter().any(|b| key(b) == key(a)) {
+            let [task, alg, steps] = key(a);
+            return Err(LayoutError::SharedCell {
+                row: format!("{task} {alg}"),
+                col: format!("{steps} steps"),
+            });
+        }
+    }
+    let mut tasks = serde_json::Map::new();
+    let mut per_alg: BTreeMap<String, Vec<Option<f64>>> = BTreeMap::new();
+    for (task, series) in line_series(&results, BUDGET_X) {
+        let mut algs = serde_json::Map::new();
+        for (alg, points) in series {
+            let flat = flattened_at(&points, tolerance);
+            per_alg.entry(alg.clone()).or_default().push(flat);
+            let pts: Vec<serde_json::Value> = points
+                .iter()
+                .map(|&(x, m, s)| json!({ BUDGET_X: x, "mean": m, "std": s }))
+                .collect();
+            algs.insert(alg, json!({ "points": pts, "flattened_at": flat }));
+        }
+        tasks.insert(task, serde_json::Value::Object(algs));
+    }
+    let budgets: serde_json::Map<String, serde_json::Value> = per_alg
+        .into_iter()
+        .map(|(alg, flats)| {
+            let all: Option<Vec<f64>> = flats.into_iter().collect();
+            let b = all.map(|v| v.into_iter().fold(0.0, f64::max));
+            (alg, json!(b))
+        })
+        .collect();
+    Ok(json!({
+        "fixed": fixed_params(&results),
+        "x": BUDGET_X,
+        "tolerance": tolerance,
+        "rule": format!(
+            "flattened_at: the smallest budget whose mean deterministic success every larger budget stays within {tolerance} of; budget: per algorithm the largest flattened_at over the tasks (null: still moving on some task)"
+        ),
+        "tasks": tasks,
+        "budgets": budgets,
+        "entries": lines_json(&results, BUDGET_X)["entries"].clone(),
+    }))
+}
+
 /// The §5 variants side by side: per task, per algorithm (`-` written `_`: `mcp`, `mcp_knr`,
 /// `mcp_factored`), the last iterate's score (`last`, deterministic, with `stochastic` beside
 /// it) and the mixture of iterates' (`mixture`, `null` for runs that output their last
@@ -1239,6 +1338,101 @@ task = "lever-pull"
             .collect();
         let ranks = comparison_ranks(&comparison_json(&partial, &spec.varying), "algorithm");
         assert_eq!(ranks["rows_ranked"], 2);
+    }
+
+    #[test]
+    fn a_series_has_flattened_where_every_larger_budget_stays_within_the_tolerance() {
+        let p = |v: &[(f64, f64)]| v.iter().map(|&(x, m)| (x, m, 0.0)).collect::<Vec<_>>();
+        // Rises to 20k, then within 0.05 of 0.5 at 40k and 80k: flat from 20k.
+        let rising = p(&[(1e4, 0.2), (2e4, 0.5), (4e4, 0.54), (8e4, 0.47)]);
+        assert_eq!(flattened_at(&rising, 0.05), Some(2e4));
+        // Still climbing by more than the tolerance at its last budget: not flat.
+        let climbing = p(&[(1e4, 0.2), (2e4, 0.3), (4e4, 0.4)]);
+        assert_eq!(flattened_at(&climbing, 0.05), None);
+        // The largest budget alone confirms nothing.
+        assert_eq!(flattened_at(&p(&[(1e4, 0.2)]), 0.05), None);
+        // A dip beyond the tolerance after an early plateau moves the answer later.
+        let dip = p(&[(1e4, 0.5), (2e4, 0.52), (4e4, 0.3), (8e4, 0.32)]);
+        assert_eq!(flattened_at(&dip, 0.05), Some(4e4));
+    }
+
+    #[test]
+    fn the_budget_layout_reads_each_algorithms_own_step_count_and_takes_the_worst_task() {
+        let spec = SweepSpec::parse(
+            r#"
+id = "budget"
+seeds = [0]
+[fixed]
+preferences = 1000
+[grid]
+algorithm = ["mcp", "mr"]
+[[coupled.budget]]
+"mcp.steps" = 10000
+"iql.steps" = 10000
+[[coupled.budget]]
+"mcp.steps" = 20000
+"iql.steps" = 20000
+[[coupled.budget]]
+"mcp.steps" = 40000
+"iql.steps" = 40000
+[[coupled.task]]
+task = "drawer-open"
+data = "d.npz"
+[[coupled.task]]
+task = "lever-pull"
+data = "l.npz"
+"#,
+            "budget.toml",
+        )
+        .unwrap();
+        let order: Vec<(String, String, i64)> = spec
+            .trials
+            .iter()
+            .map(|t| {
+                let steps = text(&t.params, "mcp.steps").parse().unwrap();
+                (text(&t.params, "task"), text(&t.params, "algorithm"), steps)
+            })
+            .collect();
+        // MCP flat from 20k on drawer-open, from 10k on lever-pull; MR flat from 10k on
+        // drawer-open, still rising on lever-pull.
+        let score = |i: usize| {
+            let (task, alg, steps) = &order[i];
+            let s = match (task.as_str(), alg.as_str(), steps) {
+                ("drawer-open", "mcp", 10000) => 0.1,
+                ("drawer-open", "mcp", _) => 0.6,
+                ("lever-pull", "mcp", _) => 0.5,
+                ("drawer-open", "mr", _) => 0.4,
+                ("lever-pull", "mr", n) => *n as f64 / 50000.0,
+                _ => unreachable!(),
+            };
+            Some((s, vec![]))
+        };
+        let j = budget_json(&per_config(&run_all(&spec, score)), 0.05).unwrap();
+        assert_eq!(
+            j["tasks"]["drawer-open"]["mcp"]["flattened_at"],
+            json!(20000.0)
+        );
+        assert_eq!(
+            j["tasks"]["lever-pull"]["mcp"]["flattened_at"],
+            json!(10000.0)
+        );
+        assert_eq!(j["tasks"]["lever-pull"]["mr"]["flattened_at"], json!(null));
+        assert_eq!(j["budgets"]["mcp"], json!(20000.0));
+        assert_eq!(j["budgets"]["mr"], json!(null));
+        let pts = j["tasks"]["lever-pull"]["mr"]["points"].as_array().unwrap();
+        let xs: Vec<f64> = pts.iter().map(|p| p["steps"].as_f64().unwrap()).collect();
+        assert_eq!(xs, [10000.0, 20000.0, 40000.0]);
+        assert_eq!(j["entries"].as_array().unwrap().len(), 12);
+    }
+
+    #[test]
+    fn the_budget_layout_refuses_a_sweep_that_varies_more_than_the_budget() {
+        // Table 3's grid: λ1 varies at one budget, so three configurations share each point.
+        let r = per_config(&finished_state());
+        assert!(matches!(
+            budget_json(&r, 0.05),
+            Err(LayoutError::SharedCell { .. })
+        ));
     }
 
     #[test]
