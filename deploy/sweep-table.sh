@@ -117,10 +117,11 @@ esac
 # The per-row mean curves go next to the results: docs/figures/table2-drawer-open-500.png,
 # docs/figures/table3-lambda1.png, …
 mkdir -p docs/figures
-for f in "sweeps/$ID"/curves-*.png "sweeps/$ID"/lines-*.png; do
+for f in "sweeps/$ID"/curves-*.png "sweeps/$ID"/lines-*.png "sweeps/$ID"/budget-*.png; do
     [ -e "$f" ] || continue
     name=${f##*/curves-}
     name=${name##*/lines-}
+    name=${name##*/budget-}
     cp "$f" "docs/figures/$TABLE-${name#mcp.}"
 done
 if [ -e "sweeps/$ID/curves.png" ]; then cp "sweeps/$ID/curves.png" "docs/figures/$TABLE-curves.png"; fi

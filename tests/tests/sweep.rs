@@ -296,4 +296,24 @@ fn report_writes_average_ranks_and_the_line_layout_from_a_real_journal() {
     assert_eq!(&png[1..4], b"PNG");
     let md = std::fs::read_to_string(dir.join("results.md")).unwrap();
     assert!(md.contains("| average rank (500) |"), "{md}");
+    // Each algorithm's step count, from its trials' resolved configs (mcp.steps for MCP,
+    // iql.steps for the baselines).
+    for alg in ["oracle", "mr", "ipl", "pt", "mcp"] {
+        assert_eq!(j["steps"][alg], 10000, "{}", j["steps"]);
+    }
+    // The budget layout wants configurations that differ only in their budget: this
+    // journal varies the preference count at one budget, so it is refused, clearly.
+    let out = mcp()
+        .args(["sweep", "report", "--dir"])
+        .arg(&dir)
+        .arg("--budget-out")
+        .arg(tmp.path().join("budget.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("--budget-out") && err.contains("several configurations"),
+        "{err}"
+    );
 }

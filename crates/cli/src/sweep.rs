@@ -89,7 +89,7 @@ enum SweepCommand {
         /// step count the sweep ran (`mcp.steps` for MCP, `iql.steps` for the baselines), where
         /// that series has flattened, and per algorithm the budget flat on every task
         /// (deploy/sweeps/budget.toml → docs/results/budget.json); plus one plot per task,
-        /// `lines-<task>.png` (score against steps, mean ± std band per algorithm).
+        /// `budget-<task>.png` (score against steps, mean ± std band per algorithm).
         #[arg(long)]
         budget_out: Option<PathBuf>,
         /// The budget layout's tolerance: a series has flattened at the smallest step count
@@ -430,19 +430,20 @@ fn report(dir: &Path, outs: Outputs<'_>, command: Option<String>, merge: bool) -
             },
         ),
     ];
-    let budgeted = report::with_budget(&results);
+    // (the configurations, the x field, the plot's file prefix)
+    let budgeted = outs.budget.map(|_| report::with_budget(&results));
     let line_plots = outs
         .lines
-        .map(|(_, x)| (&results, x))
+        .map(|(_, x)| (&results, x, "lines"))
         .into_iter()
-        .chain(outs.budget.map(|_| (&budgeted, report::BUDGET_X)));
-    for (results, x) in line_plots {
+        .chain(budgeted.as_ref().map(|b| (b, report::BUDGET_X, "budget")));
+    for (results, x, prefix) in line_plots {
         for (task, series) in report::line_series(results, x) {
             let bands: Vec<Band> = series
                 .into_iter()
                 .map(|(label, points)| Band { label, points })
                 .collect();
-            let png = dir.join(format!("lines-{task}.png"));
+            let png = dir.join(format!("{prefix}-{task}.png"));
             let title = format!("{} {task}: mean ± std over seeds", state.sweep);
             lines_with_bands(&png, &title, x, &bands)
                 .with_context(|| format!("plotting {}", png.display()))?;
