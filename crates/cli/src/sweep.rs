@@ -2,7 +2,6 @@
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use mcp_proto::msg::ParamValue;
 use mcp_recorder::plot::{Band, lines_with_bands};
 use mcp_sweep::coordinator::{self, CoordinatorConfig};
 use mcp_sweep::report;
@@ -295,37 +294,6 @@ fn combine(out: &Path, parts: &[PathBuf], allow_spec_differences: bool) -> Resul
     Ok(())
 }
 
-/// The gradient steps of each algorithm's trials (`steps` in the results files), as their
-/// learner configs resolve them (`mcp.steps` for MCP and its variants, `iql.steps` for the
-/// baselines, the defaults where a sweep sets neither): per algorithm one number when its
-/// trials agree, the distinct values in order when they do not (a budget sweep).
-fn steps_per_algorithm(state: &mcp_sweep::state::SweepState) -> serde_json::Value {
-    let mut per: std::collections::BTreeMap<String, Vec<u64>> = Default::default();
-    for t in state.trials.values() {
-        let p = &t.spec.params;
-        let Ok(cfg) = mcp_sweep::spec::learner_config(p, t.spec.seed) else {
-            continue;
-        };
-        let alg = match p.get("algorithm") {
-            Some(ParamValue::Str(a)) => a.clone(),
-            _ => cfg.algorithm.name().to_owned(),
-        };
-        let seen = per.entry(alg).or_default();
-        let n = cfg.algorithm.steps(&cfg);
-        if !seen.contains(&n) {
-            seen.push(n);
-        }
-    }
-    per.into_iter()
-        .map(|(alg, mut v)| {
-            v.sort_unstable();
-            let value = if v.len() == 1 { json!(v[0]) } else { json!(v) };
-            (alg, value)
-        })
-        .collect::<serde_json::Map<_, _>>()
-        .into()
-}
-
 /// The lines of spec `a` missing from `b` (`-`) and of `b` missing from `a` (`+`).
 fn spec_differences(pa: &Path, a: &str, pb: &Path, b: &str) -> String {
     let mut out = format!("--- {}\n+++ {}\n", pa.display(), pb.display());
@@ -454,7 +422,7 @@ fn report(dir: &Path, outs: Outputs<'_>, command: Option<String>, merge: bool) -
         let Some(out) = out else { continue };
         let p = state.progress();
         j["sweep"] = json!(state.sweep.as_str());
-        j["steps"] = steps_per_algorithm(&state);
+        j["steps"] = report::steps_json(&state);
         j["command"] = json!(command);
         j["score"] = json!(
             "per trial the mean success rate of its last 5 evaluations; mean and (population) std over seeds"

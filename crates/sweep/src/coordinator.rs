@@ -20,8 +20,8 @@ use zenoh::query::Query;
 use mcp_recorder::plot::{Series, learning_curves};
 
 use crate::report::{
-    ConfigResult, LayoutError, comparison_markdown, comparison_rows, per_config, pivot_markdown,
-    results_json, sensitivity, sensitivity_markdown, trials_csv,
+    ConfigResult, LayoutError, budget_caption, comparison_markdown, comparison_rows, per_config,
+    pivot_markdown, results_json, sensitivity, sensitivity_markdown, trials_csv,
 };
 use crate::spec::{SweepSpec, value_text};
 use crate::state::{Event, Journal, SweepState};
@@ -359,8 +359,9 @@ fn reply_bin<T: mcp_proto::Message>(q: &Query, key: &str, msg: &T) {
 pub fn write_results(dir: &Path, state: &SweepState, varying: &[String]) -> Result<()> {
     let results = per_config(state);
     let mut md = format!(
-        "# Sweep {}\n\nCells: deterministic success (mean action), %, mean ± std over seeds of each trial's mean of its last 5 evaluations; stochastic success is in results.json (`stochastic_mean`).\n\n",
-        state.sweep
+        "# Sweep {}\n\nCells: deterministic success (mean action), %, mean ± std over seeds of each trial's mean of its last 5 evaluations; stochastic success is in results.json (`stochastic_mean`). {}\n\n",
+        state.sweep,
+        budget_caption(state)
     );
     let non_task = varying.iter().filter(|f| *f != "task").count();
     let compares_algorithms = varying.len() > 1 && varying.iter().any(|f| f == "algorithm");

@@ -562,6 +562,63 @@ pub fn lines_json(results: &[ConfigResult], x: &str) -> serde_json::Value {
     json!({ "fixed": fixed_params(results), "x": x, "entries": entries })
 }
 
+/// The gradient steps of each algorithm's trials, as their learner configs resolve them
+/// (`mcp.steps` for MCP and its variants, `iql.steps` for the baselines, the defaults where
+/// a sweep sets neither), keyed by the algorithm the sweep names (`mcp-no-e1` stays itself):
+/// the distinct counts, ascending — one unless the sweep is a budget sweep.
+pub fn steps_per_algorithm(state: &SweepState) -> BTreeMap<String, Vec<u64>> {
+    let mut per: BTreeMap<String, Vec<u64>> = BTreeMap::new();
+    for t in state.trials.values() {
+        let p = &t.spec.params;
+        let Ok(cfg) = crate::spec::learner_config(p, t.spec.seed) else {
+            continue;
+        };
+        let alg = match p.get("algorithm") {
+            Some(ParamValue::Str(a)) => a.clone(),
+            _ => cfg.algorithm.name().to_owned(),
+        };
+        let seen = per.entry(alg).or_default();
+        let n = cfg.algorithm.steps(&cfg);
+        if !seen.contains(&n) {
+            seen.push(n);
+            seen.sort_unstable();
+        }
+    }
+    per
+}
+
+/// [`steps_per_algorithm`] as the results files' `steps`: per algorithm one number, or the
+/// list when its trials ran several.
+pub fn steps_json(state: &SweepState) -> serde_json::Value {
+    steps_per_algorithm(state)
+        .into_iter()
+        .map(|(alg, v)| {
+            let value = if v.len() == 1 { json!(v[0]) } else { json!(v) };
+            (alg, value)
+        })
+        .collect::<serde_json::Map<_, _>>()
+        .into()
+}
+
+/// The budget line of a table's caption: each algorithm's gradient steps and the seeds, e.g.
+/// "Budget: mcp 20000, mr 10000 gradient steps; 3 seeds."
+pub fn budget_caption(state: &SweepState) -> String {
+    let steps: Vec<String> = steps_per_algorithm(state)
+        .into_iter()
+        .map(|(alg, v)| {
+            let n: Vec<String> = v.iter().map(u64::to_string).collect();
+            format!("{alg} {}", n.join("/"))
+        })
+        .collect();
+    let seeds: BTreeSet<u64> = state.trials.values().map(|t| t.spec.seed).collect();
+    format!(
+        "Budget: {} gradient steps; {} seed{}.",
+        steps.join(", "),
+        seeds.len(),
+        if seeds.len() == 1 { "" } else { "s" }
+    )
+}
+
 /// The x field of the budget layout: each configuration's own gradient-step count, whichever
 /// config key its algorithm reads it from (`mcp.steps` for MCP and its variants, `iql.steps`
 /// for the baselines; [`crate::spec::learner_config`] decides).
@@ -1338,6 +1395,31 @@ task = "lever-pull"
             .collect();
         let ranks = comparison_ranks(&comparison_json(&partial, &spec.varying), "algorithm");
         assert_eq!(ranks["rows_ranked"], 2);
+    }
+
+    #[test]
+    fn the_caption_gives_each_algorithms_own_step_count_and_the_seeds() {
+        let spec = SweepSpec::parse(
+            r#"
+id = "c"
+seeds = [0, 1, 2]
+[fixed]
+task = "drawer-open"
+data = "d.npz"
+"mcp.steps" = 20000
+"iql.steps" = 10000
+[grid]
+algorithm = ["mcp", "mr", "mcp-no-e1"]
+"#,
+            "c.toml",
+        )
+        .unwrap();
+        let state = run_all(&spec, |_| Some((0.5, vec![])));
+        assert_eq!(
+            budget_caption(&state),
+            "Budget: mcp 20000, mcp-no-e1 20000, mr 10000 gradient steps; 3 seeds."
+        );
+        assert_eq!(steps_json(&state)["mr"], json!(10000));
     }
 
     #[test]
