@@ -396,15 +396,27 @@ fn run_trial(
         );
         let session = session.clone();
         std::thread::spawn(move || {
-            while done_rx.recv_timeout(every).is_err() {
+            // After a renewal that got no answer, the next one goes out after a quarter of
+            // the usual wait: two unanswered renewals at the full pace (10 s apart plus a 5 s
+            // timeout each, with the default 30 s lease) would let a live worker's lease lapse.
+            let mut wait = every;
+            while done_rx.recv_timeout(wait).is_err() {
                 let req = LeaseRequest {
                     sweep_id: sweep.clone(),
                     worker_id: me.clone(),
                     renew: Some(lease_id.clone()),
                 };
                 let Ok(b) = codec::encode(&req) else { return };
-                match ask::<LeaseReply>(&session, &keys::lease_request(Some(&sweep)), b) {
-                    Some(Ok(LeaseReply::Renewed { .. })) | None => {} // None: coordinator down, keep going
+                let answer = ask::<LeaseReply>(&session, &keys::lease_request(Some(&sweep)), b);
+                wait = if answer.is_none() { every / 4 } else { every };
+                match answer {
+                    Some(Ok(LeaseReply::Renewed { .. })) => {}
+                    None => {
+                        // The coordinator may be down or busy: keep the trial going, say so.
+                        tracing::warn!(
+                            "renewing lease {lease_id}: no answer from the coordinator; retrying in {wait:?}"
+                        );
+                    }
                     Some(Ok(LeaseReply::Rejected { reason })) => {
                         tracing::warn!("lease {lease_id} lost: {reason}");
                         lost.store(true, Ordering::SeqCst);
