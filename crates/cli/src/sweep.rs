@@ -369,6 +369,9 @@ fn report(dir: &Path, outs: Outputs<'_>, command: Option<String>, merge: bool) -
     let today = crate::results::today();
     coordinator::write_results(dir, &state, &spec.varying)?;
     let results = report::per_config(&state);
+    // The budget layout's view (each configuration's own step count on the x axis), built
+    // once for its JSON and its plots.
+    let budgeted = outs.budget.map(|_| report::with_budget(&results));
     // (where, whether it is the comparison layout, what)
     let outputs = [
         (
@@ -391,15 +394,15 @@ fn report(dir: &Path, outs: Outputs<'_>, command: Option<String>, merge: bool) -
         (
             outs.budget.map(|b| b.0),
             false,
-            match outs.budget {
-                Some((_, tol)) => report::budget_json(&results, tol)
-                    .context("the budget layout (--budget-out)")?,
-                None => json!(null),
+            match (outs.budget, &budgeted) {
+                (Some((_, tol)), Some(b)) => {
+                    report::budget_json(b, tol).context("the budget layout (--budget-out)")?
+                }
+                _ => json!(null),
             },
         ),
     ];
     // (the configurations, the x field, the plot's file prefix)
-    let budgeted = outs.budget.map(|_| report::with_budget(&results));
     let line_plots = outs
         .lines
         .map(|(_, x)| (&results, x, "lines"))

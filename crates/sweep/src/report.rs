@@ -569,22 +569,27 @@ pub fn lines_json(results: &[ConfigResult], x: &str) -> serde_json::Value {
 pub fn steps_per_algorithm(state: &SweepState) -> BTreeMap<String, Vec<u64>> {
     let mut per: BTreeMap<String, Vec<u64>> = BTreeMap::new();
     for t in state.trials.values() {
-        let p = &t.spec.params;
-        let Ok(cfg) = crate::spec::learner_config(p, t.spec.seed) else {
+        let Some((alg, n)) = resolved_steps(&t.spec.params, t.spec.seed) else {
             continue;
         };
-        let alg = match p.get("algorithm") {
-            Some(ParamValue::Str(a)) => a.clone(),
-            _ => cfg.algorithm.name().to_owned(),
-        };
         let seen = per.entry(alg).or_default();
-        let n = cfg.algorithm.steps(&cfg);
         if !seen.contains(&n) {
             seen.push(n);
             seen.sort_unstable();
         }
     }
     per
+}
+
+/// A trial's algorithm (as the sweep names it; MCP when it names none) and the gradient steps
+/// its resolved learner config runs; `None` for params that do not resolve.
+fn resolved_steps(params: &BTreeMap<String, ParamValue>, seed: u64) -> Option<(String, u64)> {
+    let cfg = crate::spec::learner_config(params, seed).ok()?;
+    let alg = match params.get("algorithm") {
+        Some(ParamValue::Str(a)) => a.clone(),
+        _ => cfg.algorithm.name().to_owned(),
+    };
+    Some((alg, cfg.algorithm.steps(&cfg)))
 }
 
 /// [`steps_per_algorithm`] as the results files' `steps`: per algorithm one number, or the
@@ -632,9 +637,7 @@ pub fn with_budget(results: &[ConfigResult]) -> Vec<ConfigResult> {
         .iter()
         .map(|c| {
             let mut c = c.clone();
-            let steps = crate::spec::learner_config(&c.params, 0)
-                .map(|cfg| cfg.algorithm.steps(&cfg))
-                .ok();
+            let steps = resolved_steps(&c.params, 0).map(|(_, n)| n);
             c.params.remove("mcp.steps");
             c.params.remove("iql.steps");
             if let Some(n) = steps {
@@ -664,12 +667,12 @@ pub fn flattened_at(points: &[(f64, f64, f64)], tolerance: f64) -> Option<f64> {
 /// deterministic) at each budget the sweep ran and where that series flattened
 /// ([`flattened_at`]); per algorithm, the budget that is flat on every task
 /// (`budget`: the largest of the tasks' `flattened_at`, `null` when any task's series is
-/// still moving), which is what the Table 2 sweep should give it.
+/// still moving), which is what the Table 2 sweep should give it. `results` is
+/// [`with_budget`]'s view of the configurations (the one the budget plots draw too).
 pub fn budget_json(
     results: &[ConfigResult],
     tolerance: f64,
 ) -> Result<serde_json::Value, LayoutError> {
-    let results = with_budget(results);
     // A series is one task and algorithm against steps: anything else that varies would put
     // two configurations on one point.
     for (i, a) in results.iter().enumerate() {
@@ -684,7 +687,7 @@ pub fn budget_json(
     }
     let mut tasks = serde_json::Map::new();
     let mut per_alg: BTreeMap<String, Vec<Option<f64>>> = BTreeMap::new();
-    for (task, series) in line_series(&results, BUDGET_X) {
+    for (task, series) in line_series(results, BUDGET_X) {
         let mut algs = serde_json::Map::new();
         for (alg, points) in series {
             let flat = flattened_at(&points, tolerance);
@@ -705,17 +708,15 @@ pub fn budget_json(
             (alg, json!(b))
         })
         .collect();
-    Ok(json!({
-        "fixed": fixed_params(&results),
-        "x": BUDGET_X,
-        "tolerance": tolerance,
-        "rule": format!(
-            "flattened_at: the smallest budget whose mean deterministic success every larger budget stays within {tolerance} of; budget: per algorithm the largest flattened_at over the tasks (null: still moving on some task)"
-        ),
-        "tasks": tasks,
-        "budgets": budgets,
-        "entries": lines_json(&results, BUDGET_X)["entries"].clone(),
-    }))
+    // The line layout's `fixed`, `x` and `entries`, plus the budget's own fields.
+    let mut j = lines_json(results, BUDGET_X);
+    j["tolerance"] = json!(tolerance);
+    j["rule"] = json!(format!(
+        "flattened_at: the smallest budget whose mean deterministic success every larger budget stays within {tolerance} of; budget: per algorithm the largest flattened_at over the tasks (null: still moving on some task)"
+    ));
+    j["tasks"] = serde_json::Value::Object(tasks);
+    j["budgets"] = serde_json::Value::Object(budgets);
+    Ok(j)
 }
 
 /// The §5 variants side by side: per task, per algorithm (`-` written `_`: `mcp`, `mcp_knr`,
@@ -1489,7 +1490,7 @@ data = "l.npz"
             };
             Some((s, vec![]))
         };
-        let j = budget_json(&per_config(&run_all(&spec, score)), 0.05).unwrap();
+        let j = budget_json(&with_budget(&per_config(&run_all(&spec, score))), 0.05).unwrap();
         assert_eq!(
             j["tasks"]["drawer-open"]["mcp"]["flattened_at"],
             json!(20000.0)
@@ -1512,7 +1513,7 @@ data = "l.npz"
         // Table 3's grid: λ1 varies at one budget, so three configurations share each point.
         let r = per_config(&finished_state());
         assert!(matches!(
-            budget_json(&r, 0.05),
+            budget_json(&with_budget(&r), 0.05),
             Err(LayoutError::SharedCell { .. })
         ));
     }
