@@ -1,7 +1,8 @@
 //! The Table 2 baselines and the Figure 2a ablations through the `mcp` binary: each trains on
 //! real Meta-World data and writes snapshots that name it, a baseline killed mid-run resumes
 //! to the weights of an uninterrupted one, its snapshots evaluate in the simulator like
-//! MCP's, and an unknown algorithm is refused with the known names.
+//! MCP's, a run's first steps are a shorter run's exactly when no schedule reads its length,
+//! and an unknown algorithm is refused with the known names.
 #![allow(clippy::unwrap_used)]
 
 use mcp_integration::{fast_train_args, mcp, run_ok, small_dataset};
@@ -64,6 +65,22 @@ fn every_baseline_trains_resumes_and_evaluates_through_the_cli() {
             reward_model,
             "{pre}"
         );
+    }
+
+    // A run's first 20 steps are a 20-step run's exactly when no schedule of its config reads
+    // its length: DPPO and APPO keep their rates (the budget layout reads their shorter
+    // budgets off one long run), MR anneals its actor on a cosine over the run.
+    for (alg, same) in [("dppo", true), ("appo", true), ("mr", false)] {
+        let short = dir.join(format!("{alg}-20"));
+        run(&args(alg, &data, &prefs, &short, 20));
+        let eq = snapshot(&short, 20).weights == snapshot(&dir.join(alg), 20).weights;
+        assert_eq!(
+            eq, same,
+            "{alg}: the 20-step run's weights against the 40-step run's at 20"
+        );
+        let cfg = mcp_learner::config::LearnerConfig::resolve("drawer-open", Some(alg), None, &[])
+            .unwrap();
+        assert_eq!(cfg.algorithm.anneals_over_run(&cfg), !same, "{alg}");
     }
 
     // Stopped at step 20 and resumed (the checkpoint holds the relabelled rewards, DPPO's

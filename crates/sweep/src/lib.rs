@@ -11,6 +11,11 @@ pub mod spec;
 pub mod state;
 pub mod worker;
 
+/// SPEC §5: a trial's score is the mean of its last this many evaluations (deterministic,
+/// stochastic and mixture alike); the budget layout reads shorter budgets off a curve by the
+/// same rule.
+pub const SCORE_LAST: usize = 5;
+
 #[derive(Debug, thiserror::Error)]
 pub enum SweepError {
     #[error("sweep spec {file}: {problem}")]

@@ -28,6 +28,10 @@ pub struct ConfigResult {
     pub unfinished: usize,
     /// What its scores are: success rates (shown in %) or average total returns.
     pub score_by: ScoreBy,
+    /// `Some(n)`: the budget layout read these scores off the curves of this configuration's
+    /// n-step runs (their schedules do not read the step count, [`with_budget`]); they carry
+    /// no stochastic or mixture scores. `None`: the configuration's own runs.
+    pub read_off: Option<u64>,
 }
 
 impl ConfigResult {
@@ -63,6 +67,41 @@ impl ConfigResult {
                     .then(|| (step, ys.iter().sum::<f64>() / ys.len() as f64))
             })
             .collect()
+    }
+
+    /// This configuration as a run of `budget` steps, read off its longer runs' curves: per
+    /// seed the mean of the last [`crate::SCORE_LAST`] evaluations up to `budget`, and the
+    /// curve up to it. A seed counts only if its run evaluated at `budget` itself. Only for
+    /// runs whose first `budget` steps are those of a `budget`-step run
+    /// ([`mcp_learner::config::Algorithm::anneals_over_run`] false); `steps` is their own
+    /// length.
+    fn read_off_at(&self, budget: u64, steps: u64) -> ConfigResult {
+        let mut scores = Vec::new();
+        let mut curves = Vec::new();
+        for (seed, curve) in &self.curves {
+            let upto: Vec<(u64, f64)> = curve.iter().copied().filter(|p| p.0 <= budget).collect();
+            if upto.last().is_some_and(|p| p.0 == budget) {
+                let last: Vec<f64> = upto
+                    .iter()
+                    .rev()
+                    .take(crate::SCORE_LAST)
+                    .map(|p| p.1)
+                    .collect();
+                scores.push((*seed, last.iter().sum::<f64>() / last.len() as f64));
+                curves.push((*seed, upto));
+            }
+        }
+        ConfigResult {
+            params: self.params.clone(),
+            unfinished: self.unfinished + (self.scores.len() - scores.len()),
+            scores,
+            stochastic_scores: Vec::new(),
+            mixture_scores: Vec::new(),
+            curves,
+            failed: self.failed,
+            score_by: self.score_by,
+            read_off: Some(steps),
+        }
     }
 
     fn cell(&self) -> String {
@@ -109,6 +148,7 @@ pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
                     failed: 0,
                     unfinished: 0,
                     score_by: ScoreBy::Success,
+                    read_off: None,
                 });
                 out.len() - 1
             }
@@ -326,6 +366,9 @@ fn scores_entry(c: &ConfigResult) -> serde_json::Map<String, serde_json::Value> 
     );
     e.insert("failed".into(), json!(c.failed));
     e.insert("unfinished".into(), json!(c.unfinished));
+    if let Some(n) = c.read_off {
+        e.insert("read_off_steps".into(), json!(n));
+    }
     e
 }
 
@@ -569,7 +612,7 @@ pub fn lines_json(results: &[ConfigResult], x: &str) -> serde_json::Value {
 pub fn steps_per_algorithm(state: &SweepState) -> BTreeMap<String, Vec<u64>> {
     let mut per: BTreeMap<String, Vec<u64>> = BTreeMap::new();
     for t in state.trials.values() {
-        let Some((alg, n)) = resolved_steps(&t.spec.params, t.spec.seed) else {
+        let Some((alg, n, _)) = resolved_steps(&t.spec.params, t.spec.seed) else {
             continue;
         };
         let seen = per.entry(alg).or_default();
@@ -581,15 +624,18 @@ pub fn steps_per_algorithm(state: &SweepState) -> BTreeMap<String, Vec<u64>> {
     per
 }
 
-/// A trial's algorithm (as the sweep names it; MCP when it names none) and the gradient steps
-/// its resolved learner config runs; `None` for params that do not resolve.
-fn resolved_steps(params: &BTreeMap<String, ParamValue>, seed: u64) -> Option<(String, u64)> {
+/// A trial's algorithm (as the sweep names it; MCP when it names none), the gradient steps
+/// its resolved learner config runs, and whether a schedule of that config reads them
+/// ([`mcp_learner::config::Algorithm::anneals_over_run`]); `None` for params that do not
+/// resolve.
+fn resolved_steps(params: &BTreeMap<String, ParamValue>, seed: u64) -> Option<(String, u64, bool)> {
     let cfg = crate::spec::learner_config(params, seed).ok()?;
     let alg = match params.get("algorithm") {
         Some(ParamValue::Str(a)) => a.clone(),
         _ => cfg.algorithm.name().to_owned(),
     };
-    Some((alg, cfg.algorithm.steps(&cfg)))
+    let a = cfg.algorithm;
+    Some((alg, a.steps(&cfg), a.anneals_over_run(&cfg)))
 }
 
 /// [`steps_per_algorithm`] as the results files' `steps`: per algorithm one number, or the
@@ -632,20 +678,44 @@ pub const BUDGET_X: &str = "steps";
 /// The results with each configuration's step count as the field [`BUDGET_X`] and the two
 /// step keys removed, so that a budget sweep's configurations of one task and algorithm
 /// differ only in [`BUDGET_X`] and [`line_series`] can draw score against budget.
+///
+/// A configuration whose schedules do not read the step count (DPPO, APPO:
+/// [`mcp_learner::config::Algorithm::anneals_over_run`]) also stands for every smaller budget
+/// of the sweep it has no runs of its own at: its runs' first n steps are an n-step run's, so
+/// those points are read off their curves ([`ConfigResult::read_off`]). A budget sweep runs
+/// such algorithms at its largest budget only.
 pub fn with_budget(results: &[ConfigResult]) -> Vec<ConfigResult> {
-    results
+    let own: Vec<(ConfigResult, Option<(u64, bool)>)> = results
         .iter()
         .map(|c| {
             let mut c = c.clone();
-            let steps = resolved_steps(&c.params, 0).map(|(_, n)| n);
+            let resolved = resolved_steps(&c.params, 0).map(|(_, n, anneals)| (n, anneals));
             c.params.remove("mcp.steps");
             c.params.remove("iql.steps");
-            if let Some(n) = steps {
+            if let Some((n, _)) = resolved {
                 c.params.insert(BUDGET_X.into(), ParamValue::Int(n as i64));
             }
-            c
+            (c, resolved)
         })
-        .collect()
+        .collect();
+    let budgets: BTreeSet<u64> = own.iter().filter_map(|(_, r)| r.map(|r| r.0)).collect();
+    let mut out: Vec<ConfigResult> = own.iter().map(|(c, _)| c.clone()).collect();
+    for (c, resolved) in &own {
+        let Some((steps, false)) = *resolved else {
+            continue;
+        };
+        for &b in budgets.range(..steps) {
+            let mut params = c.params.clone();
+            params.insert(BUDGET_X.into(), ParamValue::Int(b as i64));
+            if out.iter().any(|o| o.params == params) {
+                continue; // it ran at b: its own runs stand
+            }
+            let mut shorter = c.read_off_at(b, steps);
+            shorter.params = params;
+            out.push(shorter);
+        }
+    }
+    out
 }
 
 /// Where a score-against-budget series has flattened: the smallest budget whose mean score
@@ -692,9 +762,22 @@ pub fn budget_json(
         for (alg, points) in series {
             let flat = flattened_at(&points, tolerance);
             per_alg.entry(alg.clone()).or_default().push(flat);
+            // Each point says whether it was read off a longer run (`read_off_steps`).
+            let read_off = |x: f64| {
+                results
+                    .iter()
+                    .find(|c| {
+                        text(&c.params, "task") == task
+                            && text(&c.params, "algorithm") == alg
+                            && text(&c.params, BUDGET_X).parse::<f64>().ok() == Some(x)
+                    })
+                    .and_then(|c| c.read_off)
+            };
             let pts: Vec<serde_json::Value> = points
                 .iter()
-                .map(|&(x, m, s)| json!({ BUDGET_X: x, "mean": m, "std": s }))
+                .map(|&(x, m, s)| {
+                    json!({ BUDGET_X: x, "mean": m, "std": s, "read_off_steps": read_off(x) })
+                })
                 .collect();
             algs.insert(alg, json!({ "points": pts, "flattened_at": flat }));
         }
@@ -712,7 +795,8 @@ pub fn budget_json(
     let mut j = lines_json(results, BUDGET_X);
     j["tolerance"] = json!(tolerance);
     j["rule"] = json!(format!(
-        "flattened_at: the smallest budget whose mean deterministic success every larger budget stays within {tolerance} of; budget: per algorithm the largest flattened_at over the tasks (null: still moving on some task)"
+        "flattened_at: the smallest budget whose mean deterministic success every larger budget stays within {tolerance} of; budget: per algorithm the largest flattened_at over the tasks (null: still moving on some task); read_off_steps: the point's scores are the mean of the last {n} evaluations up to its budget on the curves of runs that long, whose schedules do not read their step count (deterministic only)",
+        n = crate::SCORE_LAST
     ));
     j["tasks"] = serde_json::Value::Object(tasks);
     j["budgets"] = serde_json::Value::Object(budgets);
@@ -1506,6 +1590,90 @@ data = "l.npz"
         let xs: Vec<f64> = pts.iter().map(|p| p["steps"].as_f64().unwrap()).collect();
         assert_eq!(xs, [10000.0, 20000.0, 40000.0]);
         assert_eq!(j["entries"].as_array().unwrap().len(), 12);
+    }
+
+    #[test]
+    fn the_budget_layout_reads_shorter_budgets_off_runs_whose_schedules_ignore_their_length() {
+        // MR anneals its actor over the run: it runs every budget. APPO does not: it runs the
+        // largest only. DPPO ran 10k itself. IPL ran only 40k but anneals: nothing to read off.
+        let mut runs = String::new();
+        for (alg, steps) in [
+            ("mr", 10000),
+            ("mr", 20000),
+            ("mr", 40000),
+            ("appo", 40000),
+            ("dppo", 10000),
+            ("dppo", 40000),
+            ("ipl", 40000),
+        ] {
+            runs += &format!(
+                "[[coupled.run]]\nalgorithm = \"{alg}\"\n\"mcp.steps\" = {steps}\n\"iql.steps\" = {steps}\n"
+            );
+        }
+        let spec = SweepSpec::parse(
+            &format!(
+                "id = \"budget\"\nseeds = [0, 1]\n[fixed]\ntask = \"lever-pull\"\ndata = \"l.npz\"\n{runs}"
+            ),
+            "budget.toml",
+        )
+        .unwrap();
+        // Every run is evaluated each 1 250 steps; success climbs as step / 100 000, seed 1
+        // 0.1 above seed 0; the run's own score is its last five evaluations'.
+        let outcome = |i: usize| {
+            let t = &spec.trials[i];
+            let n: u64 = text(&t.params, "iql.steps").parse().unwrap();
+            let curve: Vec<(u64, f64)> = (0..=n / 1250)
+                .map(|k| (k * 1250, (k * 1250) as f64 / 1e5 + 0.1 * t.seed as f64))
+                .collect();
+            let last: f64 = curve.iter().rev().take(5).map(|p| p.1).sum::<f64>() / 5.0;
+            Some((last, curve))
+        };
+        let r = with_budget(&per_config(&run_all(&spec, outcome)));
+        let point = |alg: &str, b: i64| {
+            r.iter()
+                .find(|c| {
+                    text(&c.params, "algorithm") == alg
+                        && c.params.get(BUDGET_X) == Some(&ParamValue::Int(b))
+                })
+                .cloned()
+        };
+        // APPO at 10k: the mean of its 40k runs' evaluations at 5k, 6.25k, …, 10k.
+        let appo10 = point("appo", 10000).unwrap();
+        assert_eq!(appo10.read_off, Some(40000));
+        let want = [0.075, 0.175];
+        for ((seed, got), w) in appo10.scores.iter().zip(want) {
+            assert!((got - w).abs() < 1e-12, "seed {seed}: {got} vs {w}");
+        }
+        assert_eq!(appo10.curves[0].1.last(), Some(&(10000, 0.1)));
+        assert!(appo10.stochastic_scores.is_empty());
+        let appo20 = point("appo", 20000).unwrap();
+        assert!((appo20.scores[0].1 - 0.175).abs() < 1e-12);
+        // DPPO's own 10k runs stand; its 20k is read off the 40k runs.
+        assert_eq!(point("dppo", 10000).unwrap().read_off, None);
+        assert_eq!(point("dppo", 20000).unwrap().read_off, Some(40000));
+        // MR's runs are all its own; IPL, which anneals, gets no shorter points.
+        for b in [10000, 20000, 40000] {
+            assert_eq!(point("mr", b).unwrap().read_off, None);
+        }
+        assert!(point("ipl", 10000).is_none() && point("ipl", 20000).is_none());
+        assert_eq!(r.len(), 7 + 3);
+
+        // The layout's points and entries say which were read off, and the rule says how.
+        let j = budget_json(&r, 0.05).unwrap();
+        let pts = j["tasks"]["lever-pull"]["appo"]["points"]
+            .as_array()
+            .unwrap();
+        let read: Vec<&serde_json::Value> = pts.iter().map(|p| &p["read_off_steps"]).collect();
+        assert_eq!(read, [&json!(40000), &json!(40000), &json!(null)]);
+        assert!(j["rule"].as_str().unwrap().contains("last 5 evaluations"));
+        let e = j["entries"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|e| e["algorithm"] == "appo" && e["steps"] == 10000)
+            .unwrap();
+        assert_eq!(e["read_off_steps"], json!(40000));
+        assert_eq!(e["stochastic_mean"], json!(null));
     }
 
     #[test]

@@ -652,7 +652,7 @@ mod shipped {
                     "table11" => 30,  // 2 tasks × 5 λb × 3 seeds
                     "variants" => 18, // 2 tasks × MCP and its 2 §5 variants × 3 seeds
                     "table8" => 24,   // Ant, Humanoid × Oracle, MR, APPO, MCP × 3 seeds
-                    "budget" => 126,  // 7 algorithms × 3 budgets × 2 tasks × 3 seeds
+                    "budget" => 102,  // (5 × 3 budgets + DPPO, APPO at 40k) × 2 tasks × 3 seeds
                     other => panic!("{other}: add its trial count here"),
                 };
                 assert_eq!(s.trials.len(), want, "{}", p.display());

@@ -452,10 +452,10 @@ fn run_trial(
         let v = view.lock().unwrap_or_else(|p| p.into_inner()).clone();
         if v.is_complete() {
             break Some(TrialOutcome::Done {
-                score: v.score(5).unwrap_or(0.0),
+                score: v.score(crate::SCORE_LAST).unwrap_or(0.0),
                 curve: v.curve(),
-                stochastic_score: v.stochastic_score(5).unwrap_or(0.0),
-                mixture_score: v.mixture_score(5),
+                stochastic_score: v.stochastic_score(crate::SCORE_LAST).unwrap_or(0.0),
+                mixture_score: v.mixture_score(crate::SCORE_LAST),
                 score_by: v.score_by(),
             });
         }

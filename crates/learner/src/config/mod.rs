@@ -103,6 +103,21 @@ impl Algorithm {
             _ => cfg.iql.steps,
         }
     }
+
+    /// Whether a run with this config schedules anything by its total step count: β_KL's
+    /// linear decay to 0 at the last step (MCP, `mcp.kl_decay = "linear"`) or the actor's
+    /// cosine annealing over the run (the IQL-based learners, `iql.actor_cosine`). When it
+    /// does not (DPPO, APPO, and the others with those schedules off), a run's first n steps
+    /// are those of an n-step run, snapshot for snapshot, so one long run's curve stands for
+    /// every shorter budget (the budget layout reads them off it, `mcp sweep report
+    /// --budget-out`).
+    pub fn anneals_over_run(self, cfg: &LearnerConfig) -> bool {
+        match self {
+            Self::Mcp => cfg.mcp.kl_decay == KlDecay::Linear,
+            Self::Oracle | Self::Mr | Self::Ipl | Self::Pt | Self::Bc => cfg.iql.actor_cosine,
+            Self::Dppo | Self::Appo => false,
+        }
+    }
 }
 
 /// The names a run or a sweep may give as its algorithm: the learners, MCP's ablations of
@@ -412,6 +427,25 @@ mod tests {
         assert!(!LearnerConfig::has_table7_row("reach"));
         let e = LearnerConfig::resolve("reach", Some("mcq"), None, &[]).unwrap_err();
         assert!(e.to_string().contains("unknown algorithm `mcq`"), "{e}");
+    }
+
+    #[test]
+    fn a_run_anneals_over_its_length_exactly_when_a_schedule_reads_the_total() {
+        let anneals = |alg: &str, sets: &[&str]| {
+            let c = resolve(None, sets, Some(alg));
+            c.algorithm.anneals_over_run(&c)
+        };
+        // The defaults: β_KL decays linearly (MCP and its variants), the IQL actor's rate on
+        // a cosine (Oracle, MR, IPL, PT, BC); DPPO and APPO keep their rates.
+        for alg in ["mcp", "mcp-no-e1", "oracle", "mr", "ipl", "pt", "bc"] {
+            assert!(anneals(alg, &[]), "{alg}");
+        }
+        for alg in ["dppo", "appo"] {
+            assert!(!anneals(alg, &[]), "{alg}");
+        }
+        // With those schedules off, no run reads its length.
+        assert!(!anneals("mcp", &["mcp.kl_decay=\"constant\""]));
+        assert!(!anneals("mr", &["iql.actor_cosine=false"]));
     }
 
     #[test]
