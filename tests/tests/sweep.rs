@@ -1,8 +1,9 @@
 //! A sweep over a real router: coordinator, two workers and an evaluator as processes, on a
 //! tiny grid (2 λ1 × 2 datasets × 2 seeds, one dataset missing so its trials fail). One
-//! worker is SIGKILLed mid-trial, the coordinator is SIGKILLed mid-sweep and resumed; every
-//! trial ends exactly once, nothing finished runs again, and failures are retried a bounded
-//! number of times.
+//! worker is SIGKILLed mid-trial, then the coordinator and the other worker together (the
+//! whole sweep stops) and the coordinator is resumed with a fresh worker; every trial ends
+//! exactly once, nothing finished runs again, the stopped sweep's lease costs no attempt,
+//! and failures are retried a bounded number of times.
 #![allow(clippy::unwrap_used)]
 
 use std::collections::BTreeMap;
@@ -129,7 +130,7 @@ data = "{missing}"
         )
     };
     let mut w1 = worker("w1");
-    let _w2 = worker("w2");
+    let mut w2 = worker("w2");
 
     // Kill w1 while it runs a trial whose learner has started: one of w1's leases (the
     // coordinator logs `<trial>: leased to w1`) whose learner.log says the learner is up.
@@ -155,9 +156,22 @@ data = "{missing}"
         log_has(&w1_log, "stdin closed (its worker is gone)")
     });
 
-    // Kill the coordinator once at least one trial is done, then resume it.
+    // Once at least one trial is done and w2 holds a lease, stop the whole sweep: the
+    // coordinator, then w2 (so no live coordinator sees w2 go). Resume it with a fresh worker.
     wait_until(Duration::from_secs(300), || log_has(&c1_log, "done by"));
+    let w2_lease = || {
+        let (_, st) = Journal::open(&sdir.join("journal.jsonl")).ok()?;
+        st.trials.values().find_map(|t| match &t.status {
+            Status::Leased {
+                lease_id, worker, ..
+            } if worker.as_str() == "w2" => Some(lease_id.clone()),
+            _ => None,
+        })
+    };
+    wait_until(Duration::from_secs(120), || w2_lease().is_some());
     coord.kill();
+    w2.kill();
+    let stopped_lease = w2_lease().expect("w2's lease, journaled before the stop");
     let before: Vec<Event> = journal_events(&sdir.join("journal.jsonl"));
     let done_before: Vec<String> = before
         .iter()
@@ -171,6 +185,7 @@ data = "{missing}"
     let c2_log = dir.join("coord2.log");
     let a: Vec<String> = coord_args("resume");
     let mut coord2 = Proc::spawn(&a.iter().map(String::as_str).collect::<Vec<_>>(), &c2_log);
+    let _w3 = worker("w3");
     coord2.wait_success(Duration::from_secs(600), &c2_log);
 
     // The journal replays to a finished sweep: 4 good trials done, 4 failed after 2 attempts.
@@ -216,7 +231,7 @@ data = "{missing}"
             let Status::Failed { reason } = &t.status else {
                 panic!("{id}: {:?}", t.status)
             };
-            assert_eq!(t.attempts, 2, "bounded retries");
+            assert_eq!(t.charged(), 2, "bounded retries");
             assert!(reason.contains("gen-prefs failed"), "{reason}");
         }
     }
@@ -229,7 +244,16 @@ data = "{missing}"
             .count();
         assert_eq!(leases_after_done, 0, "{trial} ran again after it was done");
     }
-    // w1's trial went back to pending when it died, and was finished by w2.
+    // The lease w2 held when the sweep stopped went back to pending at no cost.
+    assert!(
+        events
+            .iter()
+            .any(|e| matches!(e, Event::Released { lease_id, reason, .. }
+            if *lease_id == stopped_lease && reason.contains("the sweep resumed"))),
+        "{stopped_lease} released"
+    );
+    assert!(log_has(&c2_log, "no attempt charged"));
+    // w1's trial went back to pending when it died, and was finished by another worker.
     assert!(
         events.iter().any(
             |e| matches!(e, Event::Returned { reason, .. } if reason.contains("w1 disappeared"))

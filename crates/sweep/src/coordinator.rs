@@ -147,9 +147,22 @@ fn serve(
     let t0 = Instant::now();
     let done_at_start = p.done + p.failed;
     let mut alive: BTreeSet<Id> = BTreeSet::new();
-    // After a restart, leases whose workers are not alive are returned once the liveliness
-    // history has arrived; live workers keep theirs and go on renewing.
+    // After a restart, leases whose workers are not alive are released (no attempt charged:
+    // the whole sweep had stopped) once the liveliness history has arrived; live workers
+    // keep theirs and go on renewing. A lease from before the restart is `inherited` until
+    // its worker renews it: it gets a full lease period from the restart, and if it ends
+    // first (it expires, its worker's token goes, however late the router notices) that is
+    // the stop's doing, so it is released rather than charged.
     let mut reconcile_at = resumed.then(|| Instant::now() + Duration::from_secs(2));
+    let mut inherited: BTreeSet<Id> = state
+        .trials
+        .values()
+        .filter_map(|t| match &t.status {
+            crate::state::Status::Leased { lease_id, .. } => Some(lease_id.clone()),
+            _ => None,
+        })
+        .collect();
+    let grace_until = unix_ms() + state.lease_ms;
     let mut last_progress = Instant::now() - Duration::from_secs(60);
     let commit = |journal: &mut Journal, state: &mut SweepState, ev: &Event| -> Result<()> {
         journal.commit(state, ev)?;
@@ -173,6 +186,7 @@ fn serve(
                     Some(Ok(req)) if req.sweep_id == sweep => match req.renew {
                         Some(lease) => match state.renew(&lease, &req.worker_id, unix_ms()) {
                             Ok(ev) => {
+                                inherited.remove(&lease);
                                 commit(&mut journal, &mut state, &ev)?;
                                 let Event::Renewed {
                                     expires_unix_ms, ..
@@ -264,6 +278,7 @@ fn serve(
             Ok(Ev::WorkerGone(id)) => {
                 alive.remove(&id);
                 for ev in state.worker_gone(&id) {
+                    let ev = uncharged_if_inherited(ev, &inherited);
                     commit(&mut journal, &mut state, &ev)?;
                     println!("worker {id} gone: {}", describe_end(&ev));
                 }
@@ -284,7 +299,7 @@ fn serve(
                 })
                 .collect();
             for w in orphans {
-                for ev in state.worker_gone(&w) {
+                for ev in state.released_at_restart(&w) {
                     commit(&mut journal, &mut state, &ev)?;
                     println!(
                         "after restart, worker {w} is not alive: {}",
@@ -293,7 +308,16 @@ fn serve(
                 }
             }
         }
-        for ev in state.expire(unix_ms()) {
+        let now = unix_ms();
+        let expiring: Vec<Event> = state
+            .expire(now)
+            .into_iter()
+            .filter(|ev| {
+                now >= grace_until || !ended_lease(ev).is_some_and(|l| inherited.contains(l))
+            })
+            .map(|ev| uncharged_if_inherited(ev, &inherited))
+            .collect();
+        for ev in expiring {
             commit(&mut journal, &mut state, &ev)?;
             println!("{}", describe_end(&ev));
         }
@@ -328,6 +352,39 @@ fn serve(
     Ok(state)
 }
 
+/// The lease an ending event ends.
+fn ended_lease(ev: &Event) -> Option<&Id> {
+    match ev {
+        Event::Returned { lease_id, .. }
+        | Event::Released { lease_id, .. }
+        | Event::Failed { lease_id, .. } => Some(lease_id),
+        _ => None,
+    }
+}
+
+/// A lost lease (expired, or its worker gone) that is still `inherited` from before a restart
+/// — its worker never renewed it since — is the stop's loss, not the trial's: released at
+/// no cost instead of returned or failed.
+fn uncharged_if_inherited(ev: Event, inherited: &BTreeSet<Id>) -> Event {
+    match ev {
+        Event::Returned {
+            trial,
+            lease_id,
+            reason,
+        }
+        | Event::Failed {
+            trial,
+            lease_id,
+            reason,
+        } if inherited.contains(&lease_id) => Event::Released {
+            trial,
+            lease_id,
+            reason: format!("{reason} before renewing it after the sweep resumed"),
+        },
+        ev => ev,
+    }
+}
+
 fn describe_end(ev: &Event) -> String {
     match ev {
         Event::Done {
@@ -337,6 +394,9 @@ fn describe_end(ev: &Event) -> String {
             ..
         } => format!("{trial} done by {worker}: score {:.1} %", 100.0 * score),
         Event::Returned { trial, reason, .. } => format!("{trial} back to pending ({reason})"),
+        Event::Released { trial, reason, .. } => {
+            format!("{trial} back to pending, no attempt charged ({reason})")
+        }
         Event::Failed { trial, reason, .. } => format!("{trial} FAILED ({reason})"),
         other => format!("{other:?}"),
     }

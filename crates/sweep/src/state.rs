@@ -9,7 +9,11 @@
 //! A trial is `Pending`, `Leased` to one worker until an expiry (renewed while it runs),
 //! `Done` with its score and curve, or `Failed` after `max_attempts` attempts. A lease that
 //! expires, whose worker disappears, or whose worker reports a failure costs one attempt and
-//! returns the trial to `Pending` while attempts remain. A `Done` trial is never leased again.
+//! returns the trial to `Pending` while attempts remain. A lease whose worker is not alive when
+//! a restarted coordinator looks (`released_at_restart`) is `Released`: back to `Pending` at
+//! no cost, because the sweep as a whole had stopped (its machine or session ended) and
+//! nothing says the trial was at fault; its next lease still gets a new id, and the trial
+//! resumes from its checkpoint. A `Done` trial is never leased again.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -47,6 +51,13 @@ pub enum Event {
     },
     /// Back to pending (worker gone, lease expired, failure with attempts left).
     Returned {
+        trial: Id,
+        lease_id: Id,
+        reason: String,
+    },
+    /// Back to pending without costing an attempt: the lease's worker was not alive when a
+    /// restarted coordinator reconciled, so the whole sweep had stopped.
+    Released {
         trial: Id,
         lease_id: Id,
         reason: String,
@@ -103,10 +114,21 @@ pub enum Status {
 pub struct TrialState {
     pub spec: TrialSpec,
     pub status: Status,
-    /// Leases granted so far.
+    /// Leases granted so far (each lease's `attempt` is its number, so lease ids stay
+    /// unique).
     pub attempts: u32,
+    /// Of those, the leases [`Event::Released`], which cost no attempt: the attempts charged
+    /// against `max_attempts` are `attempts − released`.
+    pub released: u32,
     /// Why earlier attempts ended.
     pub history: Vec<String>,
+}
+
+impl TrialState {
+    /// The attempts that count against `max_attempts`: leases not [`Event::Released`].
+    pub fn charged(&self) -> u32 {
+        self.attempts.saturating_sub(self.released)
+    }
 }
 
 /// The whole sweep, as the journal says it is.
@@ -146,6 +168,7 @@ impl SweepState {
                             spec: t.clone(),
                             status: Status::Pending,
                             attempts: 0,
+                            released: 0,
                             history: Vec::new(),
                         },
                     )
@@ -229,6 +252,17 @@ impl SweepState {
                 t.status = Status::Pending;
                 Ok(())
             }
+            Event::Released {
+                trial,
+                lease_id,
+                reason,
+            } => {
+                let t = self.held(trial, lease_id, "release")?;
+                t.history.push(format!("{reason} (no attempt charged)"));
+                t.released += 1;
+                t.status = Status::Pending;
+                Ok(())
+            }
             Event::Done {
                 trial,
                 lease_id,
@@ -259,7 +293,7 @@ impl SweepState {
                 let t = self.held(trial, lease_id, "failure")?;
                 t.history.push(reason.clone());
                 t.status = Status::Failed {
-                    reason: format!("{} attempts: {}", t.attempts, t.history.join("; ")),
+                    reason: format!("{} attempts: {}", t.charged(), t.history.join("; ")),
                 };
                 Ok(())
             }
@@ -333,8 +367,8 @@ impl SweepState {
     }
 
     fn end_attempt(&self, trial: &Id, lease: &Id, reason: String) -> Event {
-        let attempts = self.trials.get(trial).map_or(0, |t| t.attempts);
-        if attempts >= self.max_attempts {
+        let charged = self.trials.get(trial).map_or(0, TrialState::charged);
+        if charged >= self.max_attempts {
             Event::Failed {
                 trial: trial.clone(),
                 lease_id: lease.clone(),
@@ -405,6 +439,26 @@ impl SweepState {
                 } if w == worker => {
                     Some(self.end_attempt(id, lease_id, format!("worker {worker} disappeared")))
                 }
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// A restarted coordinator's reconciliation: the leases of `worker`, which is not alive,
+    /// go back to pending at no cost ([`Event::Released`]).
+    pub fn released_at_restart(&self, worker: &Id) -> Vec<Event> {
+        self.trials
+            .iter()
+            .filter_map(|(id, t)| match &t.status {
+                Status::Leased {
+                    lease_id,
+                    worker: w,
+                    ..
+                } if w == worker => Some(Event::Released {
+                    trial: id.clone(),
+                    lease_id: lease_id.clone(),
+                    reason: format!("worker {worker} was not alive when the sweep resumed"),
+                }),
                 _ => None,
             })
             .collect()
@@ -777,6 +831,53 @@ mod tests {
                 .to_string()
                 .contains("resume")
         );
+    }
+
+    #[test]
+    fn a_lease_released_at_a_restart_costs_no_attempt_and_the_next_gets_a_new_id() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("j.jsonl");
+        let (mut j, mut s) = Journal::create(&path, &created(1, 2)).unwrap();
+        let w = id("w");
+        // Twice the whole sweep stops under a lease and a restarted coordinator finds the
+        // worker gone: released, no attempt charged.
+        let mut lease_ids = BTreeSet::new();
+        for k in 0..2u64 {
+            let l = s.lease(&w, 1000 * k).unwrap();
+            j.commit(&mut s, &l).unwrap();
+            let Event::Leased { lease_id, .. } = &l else {
+                panic!()
+            };
+            lease_ids.insert(lease_id.clone());
+            let evs = s.released_at_restart(&w);
+            assert_eq!(evs.len(), 1);
+            assert!(matches!(evs[0], Event::Released { .. }));
+            j.commit(&mut s, &evs[0]).unwrap();
+        }
+        let t = &s.trials[&id("c000-s0")];
+        assert_eq!((t.attempts, t.released, t.charged()), (2, 2, 0));
+        assert_eq!(t.status, Status::Pending);
+        // The two charged attempts are still both there: an expiry returns the trial, a
+        // second one fails it, with the charged count in its reason.
+        for want_failed in [false, true] {
+            let l = s.lease(&w, 5000).unwrap();
+            j.commit(&mut s, &l).unwrap();
+            let Event::Leased { lease_id, .. } = &l else {
+                panic!()
+            };
+            assert!(lease_ids.insert(lease_id.clone()), "lease ids stay unique");
+            let evs = s.expire(10_000);
+            assert_eq!(matches!(evs[0], Event::Failed { .. }), want_failed);
+            j.commit(&mut s, &evs[0]).unwrap();
+        }
+        let Status::Failed { reason } = &s.trials[&id("c000-s0")].status else {
+            panic!()
+        };
+        assert!(reason.starts_with("2 attempts"), "{reason}");
+        assert!(reason.contains("no attempt charged"), "{reason}");
+        // Replayed, the journal gives the same state.
+        drop(j);
+        assert_eq!(Journal::open(&path).unwrap().1, s);
     }
 
     #[test]
