@@ -427,39 +427,35 @@ impl SweepState {
             })
     }
 
-    /// The trials of a worker that disappeared.
-    pub fn worker_gone(&self, worker: &Id) -> Vec<Event> {
+    /// (trial, lease) of every lease `worker` holds.
+    fn leases_of<'a>(&'a self, worker: &'a Id) -> impl Iterator<Item = (&'a Id, &'a Id)> + 'a {
         self.trials
             .iter()
-            .filter_map(|(id, t)| match &t.status {
+            .filter_map(move |(id, t)| match &t.status {
                 Status::Leased {
                     lease_id,
                     worker: w,
                     ..
-                } if w == worker => {
-                    Some(self.end_attempt(id, lease_id, format!("worker {worker} disappeared")))
-                }
+                } if w == worker => Some((id, lease_id)),
                 _ => None,
             })
+    }
+
+    /// The trials of a worker that disappeared.
+    pub fn worker_gone(&self, worker: &Id) -> Vec<Event> {
+        self.leases_of(worker)
+            .map(|(id, lease)| self.end_attempt(id, lease, format!("worker {worker} disappeared")))
             .collect()
     }
 
     /// A restarted coordinator's reconciliation: the leases of `worker`, which is not alive,
     /// go back to pending at no cost ([`Event::Released`]).
     pub fn released_at_restart(&self, worker: &Id) -> Vec<Event> {
-        self.trials
-            .iter()
-            .filter_map(|(id, t)| match &t.status {
-                Status::Leased {
-                    lease_id,
-                    worker: w,
-                    ..
-                } if w == worker => Some(Event::Released {
-                    trial: id.clone(),
-                    lease_id: lease_id.clone(),
-                    reason: format!("worker {worker} was not alive when the sweep resumed"),
-                }),
-                _ => None,
+        self.leases_of(worker)
+            .map(|(id, lease)| Event::Released {
+                trial: id.clone(),
+                lease_id: lease.clone(),
+                reason: format!("worker {worker} was not alive when the sweep resumed"),
             })
             .collect()
     }
