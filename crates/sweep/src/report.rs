@@ -265,7 +265,20 @@ pub fn sensitivity<'a>(
     results: &'a [ConfigResult],
     varying: &[String],
 ) -> Vec<(String, Vec<&'a ConfigResult>)> {
-    let fields: Vec<&String> = varying.iter().filter(|f| *f != "task").collect();
+    // A field the task determines (its dataset, coupled to it) belongs to the row, not to
+    // the swept fields: Table 11 sweeps λb on two tasks, each with its own data.
+    let task_of = |c: &ConfigResult| text(&c.params, "task");
+    let of_task = |f: &String| {
+        results.iter().all(|a| {
+            results
+                .iter()
+                .all(|b| task_of(a) != task_of(b) || text(&a.params, f) == text(&b.params, f))
+        })
+    };
+    let fields: Vec<&String> = varying
+        .iter()
+        .filter(|f| *f != "task" && !of_task(f))
+        .collect();
     let base: BTreeMap<&String, String> = fields
         .iter()
         .map(|f| {
@@ -1223,6 +1236,39 @@ task = "lever-pull"
 
     /// Table 3's layout from coupled (λ1, λ2) points: each row holds the configurations
     /// where only that λ leaves the base, with numeric column order and the JSON entries.
+    #[test]
+    fn a_field_coupled_to_the_task_is_part_of_the_row_not_a_swept_field() {
+        // Table 11: λb on two tasks, each with its own data.
+        let spec = SweepSpec::parse(
+            r#"
+id = "t11"
+seeds = [0]
+[grid]
+"mcp.lambda_b" = [0.1, 1.0, 10.0]
+[[coupled.task]]
+task = "drawer-open"
+data = "d.npz"
+[[coupled.task]]
+task = "sweep-into"
+data = "s.npz"
+"#,
+            "t11.toml",
+        )
+        .unwrap();
+        let r = per_config(&run_all(&spec, |i| Some((0.1 * i as f64, vec![]))));
+        let rows = sensitivity(&r, &spec.varying);
+        assert_eq!(rows.len(), 1, "only λb is swept");
+        assert_eq!((rows[0].0.as_str(), rows[0].1.len()), ("mcp.lambda_b", 6));
+        let md = sensitivity_markdown(&r, &spec.varying).unwrap();
+        assert!(md.contains("| task \\ mcp.lambda_b |"), "{md}");
+        assert!(
+            md.contains("| drawer-open |") && md.contains("| sweep-into |"),
+            "{md}"
+        );
+        let j = sensitivity_json(&r, &spec.varying);
+        assert_eq!(j["entries"].as_array().unwrap().len(), 6);
+    }
+
     #[test]
     fn sensitivity_rows_vary_one_field_from_the_base() {
         let spec = SweepSpec::parse(
