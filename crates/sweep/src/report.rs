@@ -1234,8 +1234,6 @@ task = "lever-pull"
         ));
     }
 
-    /// Table 3's layout from coupled (λ1, λ2) points: each row holds the configurations
-    /// where only that λ leaves the base, with numeric column order and the JSON entries.
     #[test]
     fn a_field_coupled_to_the_task_is_part_of_the_row_not_a_swept_field() {
         // Table 11: λb on two tasks, each with its own data.
@@ -1269,6 +1267,8 @@ data = "s.npz"
         assert_eq!(j["entries"].as_array().unwrap().len(), 6);
     }
 
+    /// Table 3's layout from coupled (λ1, λ2) points: each row holds the configurations
+    /// where only that λ leaves the base, with numeric column order and the JSON entries.
     #[test]
     fn sensitivity_rows_vary_one_field_from_the_base() {
         let spec = SweepSpec::parse(
