@@ -796,23 +796,47 @@ pub fn budget_json(
         }
         tasks.insert(task, serde_json::Value::Object(algs));
     }
-    let budgets: serde_json::Map<String, serde_json::Value> = per_alg
+    // The largest of some flattening points; `None` when any is `None` (still moving).
+    let largest = |flats: Vec<Option<f64>>| -> Option<f64> {
+        let all: Option<Vec<f64>> = flats.into_iter().collect();
+        all.map(|v| v.into_iter().fold(0.0, f64::max))
+    };
+    let per_alg: BTreeMap<String, Option<f64>> = per_alg
         .into_iter()
-        .map(|(alg, flats)| {
-            let all: Option<Vec<f64>> = flats.into_iter().collect();
-            let b = all.map(|v| v.into_iter().fold(0.0, f64::max));
-            (alg, json!(b))
+        .map(|(alg, flats)| (alg, largest(flats)))
+        .collect();
+    let budgets: serde_json::Map<String, serde_json::Value> = per_alg
+        .iter()
+        .map(|(alg, b)| (alg.clone(), json!(b)))
+        .collect();
+    // Table 2 gives one budget per family (`Algorithm::family`): the largest of its members'
+    // that this sweep ran, so a member flat early still gets the budget its family needs.
+    let mut per_family: BTreeMap<&'static str, Vec<&String>> = BTreeMap::new();
+    for alg in per_alg.keys() {
+        let family = results
+            .iter()
+            .find(|c| text(&c.params, "algorithm") == *alg)
+            .and_then(|c| crate::spec::learner_config(&c.params, 0).ok())
+            .map_or("unknown", |cfg| cfg.algorithm.family());
+        per_family.entry(family).or_default().push(alg);
+    }
+    let families: serde_json::Map<String, serde_json::Value> = per_family
+        .into_iter()
+        .map(|(family, algs)| {
+            let b = largest(algs.iter().map(|a| per_alg[*a]).collect());
+            (family.to_owned(), json!({ "budget": b, "from": algs }))
         })
         .collect();
     // The line layout's `fixed`, `x` and `entries`, plus the budget's own fields.
     let mut j = lines_json(results, BUDGET_X);
     j["tolerance"] = json!(tolerance);
     j["rule"] = json!(format!(
-        "flattened_at: the smallest budget whose mean deterministic success every larger budget stays within {tolerance} of; budget: per algorithm the largest flattened_at over the tasks (null: still moving on some task); read_off_steps: the point's scores are the mean of the last {n} evaluations up to its budget on the curves of runs that long, whose schedules do not read their step count (deterministic only)",
+        "flattened_at: the smallest budget whose mean deterministic success every larger budget stays within {tolerance} of; budget: per algorithm the largest flattened_at over the tasks (null: still moving on some task); families: per family the largest budget of the members the sweep ran (from), the one Table 2 gives every member; read_off_steps: the point's scores are the mean of the last {n} evaluations up to its budget on the curves of runs that long, whose schedules do not read their step count (deterministic only)",
         n = crate::SCORE_LAST
     ));
     j["tasks"] = serde_json::Value::Object(tasks);
     j["budgets"] = serde_json::Value::Object(budgets);
+    j["families"] = serde_json::Value::Object(families);
     Ok(j)
 }
 
@@ -1578,7 +1602,7 @@ seeds = [0]
 [fixed]
 preferences = 1000
 [grid]
-algorithm = ["mcp", "mr"]
+algorithm = ["mcp", "mr", "oracle"]
 [[coupled.budget]]
 "mcp.steps" = 10000
 "iql.steps" = 10000
@@ -1607,7 +1631,8 @@ data = "l.npz"
             })
             .collect();
         // MCP flat from 20k on drawer-open, from 10k on lever-pull; MR flat from 10k on
-        // drawer-open, still rising on lever-pull.
+        // drawer-open, still rising on lever-pull; Oracle flat from 10k on drawer-open, from
+        // 20k on lever-pull.
         let score = |i: usize| {
             let (task, alg, steps) = &order[i];
             let s = match (task.as_str(), alg.as_str(), steps) {
@@ -1616,6 +1641,9 @@ data = "l.npz"
                 ("lever-pull", "mcp", _) => 0.5,
                 ("drawer-open", "mr", _) => 0.4,
                 ("lever-pull", "mr", n) => *n as f64 / 50000.0,
+                ("drawer-open", "oracle", _) => 0.7,
+                ("lever-pull", "oracle", 10000) => 0.3,
+                ("lever-pull", "oracle", _) => 0.6,
                 _ => unreachable!(),
             };
             Some((s, vec![]))
@@ -1632,10 +1660,20 @@ data = "l.npz"
         assert_eq!(j["tasks"]["lever-pull"]["mr"]["flattened_at"], json!(null));
         assert_eq!(j["budgets"]["mcp"], json!(20000.0));
         assert_eq!(j["budgets"]["mr"], json!(null));
+        // A family's budget is its members': MR still moving leaves the IQL family's open.
+        assert_eq!(
+            j["families"]["mcp"],
+            json!({"budget": 20000.0, "from": ["mcp"]})
+        );
+        assert_eq!(j["budgets"]["oracle"], json!(20000.0));
+        assert_eq!(
+            j["families"]["iql"],
+            json!({"budget": null, "from": ["mr", "oracle"]})
+        );
         let pts = j["tasks"]["lever-pull"]["mr"]["points"].as_array().unwrap();
         let xs: Vec<f64> = pts.iter().map(|p| p["steps"].as_f64().unwrap()).collect();
         assert_eq!(xs, [10000.0, 20000.0, 40000.0]);
-        assert_eq!(j["entries"].as_array().unwrap().len(), 12);
+        assert_eq!(j["entries"].as_array().unwrap().len(), 18);
     }
 
     #[test]

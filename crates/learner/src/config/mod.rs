@@ -104,6 +104,17 @@ impl Algorithm {
         }
     }
 
+    /// The family the paper's Table 2 budget is chosen per (issue 15: "one budget per
+    /// algorithm family"): `"iql"` for the learners that train IQL's Q, V and AWR actor on
+    /// some reward (Oracle, MR, PT, IPL, and BC, its actor alone), and each learner with an
+    /// optimiser of its own for itself (`"mcp"`, `"dppo"`, `"appo"`).
+    pub fn family(self) -> &'static str {
+        match self {
+            Self::Oracle | Self::Mr | Self::Ipl | Self::Pt | Self::Bc => "iql",
+            Self::Mcp | Self::Dppo | Self::Appo => self.name(),
+        }
+    }
+
     /// Whether a run with this config schedules anything by its total step count: β_KL's
     /// linear decay to 0 at the last step (MCP, `mcp.kl_decay = "linear"`) or the actor's
     /// cosine annealing over the run (the IQL-based learners, `iql.actor_cosine`). When it
