@@ -813,10 +813,8 @@ pub fn budget_json(
     // that this sweep ran, so a member flat early still gets the budget its family needs.
     let mut per_family: BTreeMap<&'static str, Vec<&String>> = BTreeMap::new();
     for alg in per_alg.keys() {
-        let family = results
-            .iter()
-            .find(|c| text(&c.params, "algorithm") == *alg)
-            .and_then(|c| crate::spec::learner_config(&c.params, 0).ok())
+        // The name is a preset's (`mcp-no-e1` is MCP's family); the task does not matter.
+        let family = mcp_learner::config::LearnerConfig::resolve("", Some(alg), None, &[])
             .map_or("unknown", |cfg| cfg.algorithm.family());
         per_family.entry(family).or_default().push(alg);
     }
@@ -1750,6 +1748,10 @@ data = "l.npz"
         let read: Vec<&serde_json::Value> = pts.iter().map(|p| &p["read_off_steps"]).collect();
         assert_eq!(read, [&json!(40000), &json!(40000), &json!(null)]);
         assert!(j["rule"].as_str().unwrap().contains("last 5 evaluations"));
+        // IPL and MR are one family (IQL's); DPPO and APPO each their own.
+        let families: Vec<&String> = j["families"].as_object().unwrap().keys().collect();
+        assert_eq!(families, ["appo", "dppo", "iql"]);
+        assert_eq!(j["families"]["iql"]["from"], json!(["ipl", "mr"]));
         let e = j["entries"]
             .as_array()
             .unwrap()
