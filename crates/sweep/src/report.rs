@@ -774,7 +774,10 @@ pub fn budget_json(
         let mut algs = serde_json::Map::new();
         for (alg, points) in series {
             let flat = flattened_at(&points, tolerance);
-            per_alg.entry(alg.clone()).or_default().push(flat);
+            if !points.is_empty() {
+                // An algorithm with no finished trial yet says nothing about its budget.
+                per_alg.entry(alg.clone()).or_default().push(flat);
+            }
             // Each point says whether it was read off a longer run (`read_off_steps`).
             let read_off = |x: f64| {
                 results
@@ -1600,7 +1603,7 @@ seeds = [0]
 [fixed]
 preferences = 1000
 [grid]
-algorithm = ["mcp", "mr", "oracle"]
+algorithm = ["mcp", "mr", "oracle", "pt"]
 [[coupled.budget]]
 "mcp.steps" = 10000
 "iql.steps" = 10000
@@ -1630,7 +1633,7 @@ data = "l.npz"
             .collect();
         // MCP flat from 20k on drawer-open, from 10k on lever-pull; MR flat from 10k on
         // drawer-open, still rising on lever-pull; Oracle flat from 10k on drawer-open, from
-        // 20k on lever-pull.
+        // 20k on lever-pull; every PT trial failed.
         let score = |i: usize| {
             let (task, alg, steps) = &order[i];
             let s = match (task.as_str(), alg.as_str(), steps) {
@@ -1642,6 +1645,7 @@ data = "l.npz"
                 ("drawer-open", "oracle", _) => 0.7,
                 ("lever-pull", "oracle", 10000) => 0.3,
                 ("lever-pull", "oracle", _) => 0.6,
+                (_, "pt", _) => return None, // no PT trial has finished
                 _ => unreachable!(),
             };
             Some((s, vec![]))
@@ -1664,6 +1668,8 @@ data = "l.npz"
             json!({"budget": 20000.0, "from": ["mcp"]})
         );
         assert_eq!(j["budgets"]["oracle"], json!(20000.0));
+        // PT has no finished trial: it has no budget and does not hold its family's open.
+        assert!(j["budgets"].get("pt").is_none());
         assert_eq!(
             j["families"]["iql"],
             json!({"budget": null, "from": ["mr", "oracle"]})
@@ -1671,7 +1677,7 @@ data = "l.npz"
         let pts = j["tasks"]["lever-pull"]["mr"]["points"].as_array().unwrap();
         let xs: Vec<f64> = pts.iter().map(|p| p["steps"].as_f64().unwrap()).collect();
         assert_eq!(xs, [10000.0, 20000.0, 40000.0]);
-        assert_eq!(j["entries"].as_array().unwrap().len(), 18);
+        assert_eq!(j["entries"].as_array().unwrap().len(), 24);
     }
 
     #[test]
