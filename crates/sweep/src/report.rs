@@ -746,6 +746,32 @@ pub fn flattened_at(points: &[(f64, f64, f64)], tolerance: f64) -> Option<f64> {
         .map(|i| points[i].0)
 }
 
+/// Where a score-against-budget series stops paying for more steps, allowing for the seeds'
+/// spread: the smallest budget that no larger budget of the series beats by more than
+/// `tolerance` plus one standard error of the difference of the two means. One-sided (a larger
+/// budget that scores lower is no reason to run longer) and noise-aware (with 3 seeds whose
+/// spread exceeds `tolerance`, [`flattened_at`] can confirm no budget). As there, a budget
+/// counts only when a larger one confirms it. `points` are (budget, mean, population std,
+/// seeds), sorted by budget; the standard error of a mean is the sample std over √n, i.e.
+/// std/√(n−1), and 0 for a single seed.
+pub fn no_gain_after(points: &[(f64, f64, f64, usize)], tolerance: f64) -> Option<f64> {
+    let var_of_mean = |std: f64, n: usize| {
+        if n > 1 {
+            std * std / (n - 1) as f64
+        } else {
+            0.0
+        }
+    };
+    (0..points.len().saturating_sub(1))
+        .find(|&i| {
+            let (_, m, s, n) = points[i];
+            points[i + 1..].iter().all(|&(_, mj, sj, nj)| {
+                mj - m <= tolerance + (var_of_mean(s, n) + var_of_mean(sj, nj)).sqrt()
+            })
+        })
+        .map(|i| points[i].0)
+}
+
 /// The budget layout as JSON: per task and algorithm, the score (mean ± std over seeds,
 /// deterministic) at each budget the sweep ran and where that series flattened
 /// ([`flattened_at`]); per algorithm, the budget that is flat on every task
@@ -769,33 +795,44 @@ pub fn budget_json(
         }
     }
     let mut tasks = serde_json::Map::new();
-    let mut per_alg: BTreeMap<String, Vec<Option<f64>>> = BTreeMap::new();
+    // Per algorithm, each task's (flattened_at, no_gain_after).
+    let mut per_alg: BTreeMap<String, Vec<(Option<f64>, Option<f64>)>> = BTreeMap::new();
     for (task, series) in line_series(results, BUDGET_X) {
         let mut algs = serde_json::Map::new();
         for (alg, points) in series {
+            // The configuration behind a point: its seeds, and whether it was read off a
+            // longer run (`read_off_steps`).
+            let config_at = |x: f64| {
+                results.iter().find(|c| {
+                    text(&c.params, "task") == task
+                        && text(&c.params, "algorithm") == alg
+                        && text(&c.params, BUDGET_X).parse::<f64>().ok() == Some(x)
+                })
+            };
+            let seeded: Vec<(f64, f64, f64, usize)> = points
+                .iter()
+                .map(|&(x, m, s)| (x, m, s, config_at(x).map_or(0, |c| c.scores.len())))
+                .collect();
             let flat = flattened_at(&points, tolerance);
+            let no_gain = no_gain_after(&seeded, tolerance);
             if !points.is_empty() {
                 // An algorithm with no finished trial yet says nothing about its budget.
-                per_alg.entry(alg.clone()).or_default().push(flat);
+                per_alg
+                    .entry(alg.clone())
+                    .or_default()
+                    .push((flat, no_gain));
             }
-            // Each point says whether it was read off a longer run (`read_off_steps`).
-            let read_off = |x: f64| {
-                results
-                    .iter()
-                    .find(|c| {
-                        text(&c.params, "task") == task
-                            && text(&c.params, "algorithm") == alg
-                            && text(&c.params, BUDGET_X).parse::<f64>().ok() == Some(x)
-                    })
-                    .and_then(|c| c.read_off)
-            };
-            let pts: Vec<serde_json::Value> = points
+            let pts: Vec<serde_json::Value> = seeded
                 .iter()
-                .map(|&(x, m, s)| {
-                    json!({ BUDGET_X: x, "mean": m, "std": s, "read_off_steps": read_off(x) })
+                .map(|&(x, m, s, n)| {
+                    let read_off = config_at(x).and_then(|c| c.read_off);
+                    json!({ BUDGET_X: x, "mean": m, "std": s, "seeds": n, "read_off_steps": read_off })
                 })
                 .collect();
-            algs.insert(alg, json!({ "points": pts, "flattened_at": flat }));
+            algs.insert(
+                alg,
+                json!({ "points": pts, "flattened_at": flat, "no_gain_after": no_gain }),
+            );
         }
         tasks.insert(task, serde_json::Value::Object(algs));
     }
@@ -804,13 +841,21 @@ pub fn budget_json(
         let all: Option<Vec<f64>> = flats.into_iter().collect();
         all.map(|v| v.into_iter().fold(0.0, f64::max))
     };
-    let per_alg: BTreeMap<String, Option<f64>> = per_alg
+    // Per algorithm: (budget by flattened_at, budget by no_gain_after), each over the tasks.
+    let per_alg: BTreeMap<String, (Option<f64>, Option<f64>)> = per_alg
         .into_iter()
-        .map(|(alg, flats)| (alg, largest(flats)))
+        .map(|(alg, v)| {
+            let (flat, no_gain): (Vec<_>, Vec<_>) = v.into_iter().unzip();
+            (alg, (largest(flat), largest(no_gain)))
+        })
         .collect();
     let budgets: serde_json::Map<String, serde_json::Value> = per_alg
         .iter()
-        .map(|(alg, b)| (alg.clone(), json!(b)))
+        .map(|(alg, b)| (alg.clone(), json!(b.0)))
+        .collect();
+    let budgets_no_gain: serde_json::Map<String, serde_json::Value> = per_alg
+        .iter()
+        .map(|(alg, b)| (alg.clone(), json!(b.1)))
         .collect();
     // Table 2 gives one budget per family (`Algorithm::family`): the largest of its members'
     // that this sweep ran, so a member flat early still gets the budget its family needs.
@@ -824,19 +869,24 @@ pub fn budget_json(
     let families: serde_json::Map<String, serde_json::Value> = per_family
         .into_iter()
         .map(|(family, algs)| {
-            let b = largest(algs.iter().map(|a| per_alg[*a]).collect());
-            (family.to_owned(), json!({ "budget": b, "from": algs }))
+            let b = largest(algs.iter().map(|a| per_alg[*a].0).collect());
+            let no_gain = largest(algs.iter().map(|a| per_alg[*a].1).collect());
+            (
+                family.to_owned(),
+                json!({ "budget": b, "no_gain": no_gain, "from": algs }),
+            )
         })
         .collect();
     // The line layout's `fixed`, `x` and `entries`, plus the budget's own fields.
     let mut j = lines_json(results, BUDGET_X);
     j["tolerance"] = json!(tolerance);
     j["rule"] = json!(format!(
-        "flattened_at: the smallest budget whose mean deterministic success every larger budget stays within {tolerance} of; budget: per algorithm the largest flattened_at over the tasks (null: still moving on some task); families: per family the largest budget of the members the sweep ran (from), the one Table 2 gives every member; read_off_steps: the point's scores are the mean of the last {n} evaluations up to its budget on the curves of runs that long, whose schedules do not read their step count (deterministic only)",
+        "flattened_at: the smallest budget whose mean deterministic success every larger budget stays within {tolerance} of; budget: per algorithm the largest flattened_at over the tasks (null: still moving on some task); no_gain_after: the smallest budget no larger budget beats by more than {tolerance} plus one standard error of the difference of the means (std/sqrt(seeds-1) each); budgets_no_gain: per algorithm the largest no_gain_after over the tasks; families: per family the largest budget and no_gain of the members the sweep ran (from); Table 2 gives every member its family's no_gain (chosen before the drawer-open, MCP, DPPO and APPO rows had run: with 3 seeds whose spread exceeds the tolerance, flattened_at confirms almost nothing); read_off_steps: the point's scores are the mean of the last {n} evaluations up to its budget on the curves of runs that long, whose schedules do not read their step count (deterministic only)",
         n = crate::SCORE_LAST
     ));
     j["tasks"] = serde_json::Value::Object(tasks);
     j["budgets"] = serde_json::Value::Object(budgets);
+    j["budgets_no_gain"] = serde_json::Value::Object(budgets_no_gain);
     j["families"] = serde_json::Value::Object(families);
     Ok(j)
 }
@@ -1595,6 +1645,40 @@ algorithm = ["mcp", "mr", "mcp-no-e1"]
     }
 
     #[test]
+    fn no_gain_after_allows_for_the_seeds_spread_and_ignores_declines() {
+        // Oracle on lever-pull-1000 (budget sweep, 3 seeds): 50.1 ± 3.6, 53.9 ± 2.5,
+        // 62.1 ± 15.1. 40k beats 10k by 12.0 points, within 5 + √(3.6²/2 + 15.1²/2) = 16.0,
+        // so 10k is enough — where the two-sided rule confirms no budget.
+        let oracle = [
+            (1e4, 0.501, 0.036, 3),
+            (2e4, 0.539, 0.025, 3),
+            (4e4, 0.621, 0.151, 3),
+        ];
+        assert_eq!(no_gain_after(&oracle, 0.05), Some(1e4));
+        let strict: Vec<(f64, f64, f64)> = oracle.iter().map(|p| (p.0, p.1, p.2)).collect();
+        assert_eq!(flattened_at(&strict, 0.05), None);
+        // A rise far beyond the spread is a gain: 10k is not enough, 20k is.
+        let rising = [
+            (1e4, 0.1, 0.01, 3),
+            (2e4, 0.6, 0.01, 3),
+            (4e4, 0.62, 0.01, 3),
+        ];
+        assert_eq!(no_gain_after(&rising, 0.05), Some(2e4));
+        // A larger budget that scores lower does not call for it (MR on lever-pull: 60.0
+        // at 20k, 49.2 at 40k).
+        let decline = [
+            (1e4, 0.536, 0.0, 3),
+            (2e4, 0.6, 0.0, 3),
+            (4e4, 0.492, 0.0, 3),
+        ];
+        assert_eq!(no_gain_after(&decline, 0.05), Some(2e4));
+        // One seed has no spread to allow for: the tolerance alone decides.
+        let single = [(1e4, 0.4, 0.0, 1), (2e4, 0.46, 0.0, 1)];
+        assert_eq!(no_gain_after(&single, 0.05), None);
+        assert_eq!(no_gain_after(&single[..1], 0.05), None);
+    }
+
+    #[test]
     fn the_budget_layout_reads_each_algorithms_own_step_count_and_takes_the_worst_task() {
         let spec = SweepSpec::parse(
             r#"
@@ -1665,14 +1749,20 @@ data = "l.npz"
         // A family's budget is its members': MR still moving leaves the IQL family's open.
         assert_eq!(
             j["families"]["mcp"],
-            json!({"budget": 20000.0, "from": ["mcp"]})
+            json!({"budget": 20000.0, "no_gain": 20000.0, "from": ["mcp"]})
         );
         assert_eq!(j["budgets"]["oracle"], json!(20000.0));
         // PT has no finished trial: it has no budget and does not hold its family's open.
         assert!(j["budgets"].get("pt").is_none());
         assert_eq!(
             j["families"]["iql"],
-            json!({"budget": null, "from": ["mr", "oracle"]})
+            json!({"budget": null, "no_gain": null, "from": ["mr", "oracle"]})
+        );
+        assert_eq!(j["budgets_no_gain"]["oracle"], json!(20000.0));
+        assert_eq!(j["tasks"]["lever-pull"]["mr"]["no_gain_after"], json!(null));
+        assert_eq!(
+            j["tasks"]["drawer-open"]["mr"]["no_gain_after"],
+            json!(10000.0)
         );
         let pts = j["tasks"]["lever-pull"]["mr"]["points"].as_array().unwrap();
         let xs: Vec<f64> = pts.iter().map(|p| p["steps"].as_f64().unwrap()).collect();
