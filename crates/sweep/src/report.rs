@@ -772,6 +772,9 @@ pub fn no_gain_after(points: &[(f64, f64, f64, usize)], tolerance: f64) -> Optio
         .map(|i| points[i].0)
 }
 
+/// A budget by each rule: ([`flattened_at`], [`no_gain_after`]); `None` where it found none.
+type BudgetPair = (Option<f64>, Option<f64>);
+
 /// The budget layout as JSON: per task and algorithm, the score (mean ± std over seeds,
 /// deterministic) at each budget the sweep ran and where that series flattened
 /// ([`flattened_at`]); per algorithm, the budget that is flat on every task
@@ -796,7 +799,7 @@ pub fn budget_json(
     }
     let mut tasks = serde_json::Map::new();
     // Per algorithm, each task's (flattened_at, no_gain_after).
-    let mut per_alg: BTreeMap<String, Vec<(Option<f64>, Option<f64>)>> = BTreeMap::new();
+    let mut per_alg: BTreeMap<String, Vec<BudgetPair>> = BTreeMap::new();
     for (task, series) in line_series(results, BUDGET_X) {
         let mut algs = serde_json::Map::new();
         for (alg, points) in series {
@@ -842,7 +845,7 @@ pub fn budget_json(
         all.map(|v| v.into_iter().fold(0.0, f64::max))
     };
     // Per algorithm: (budget by flattened_at, budget by no_gain_after), each over the tasks.
-    let per_alg: BTreeMap<String, (Option<f64>, Option<f64>)> = per_alg
+    let per_alg: BTreeMap<String, BudgetPair> = per_alg
         .into_iter()
         .map(|(alg, v)| {
             let (flat, no_gain): (Vec<_>, Vec<_>) = v.into_iter().unzip();
