@@ -779,7 +779,10 @@ type BudgetPair = (Option<f64>, Option<f64>);
 /// deterministic) at each budget the sweep ran and where that series flattened
 /// ([`flattened_at`]); per algorithm, the budget that is flat on every task
 /// (`budget`: the largest of the tasks' `flattened_at`, `null` when any task's series is
-/// still moving), which is what the Table 2 sweep should give it. `results` is
+/// still moving); beside each, the same by [`no_gain_after`] (`no_gain_after`,
+/// `budgets_no_gain`), and per family ([`mcp_learner::config::Algorithm::family`]) the
+/// largest of its members' by both rules (`families`), whose `no_gain` the Table 2 sweep
+/// gives every member. `results` is
 /// [`with_budget`]'s view of the configurations (the one the budget plots draw too).
 pub fn budget_json(
     results: &[ConfigResult],
