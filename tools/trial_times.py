@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Per-trial wall time of a sweep, read off its journal's lease events.
+"""Per-trial wall time of a sweep, and how long each part took, read off its journal.
 
 The journal keeps no clock of its own, but every lease and renewal carries the lease's
 expiry (`expires_unix_ms`), each a fixed time-to-live after the event. So the time from a
@@ -7,25 +7,43 @@ lease to its last renewal is, to within one renewal interval (10 s), the time th
 
 For each finished trial it prints the deterministic and stochastic score, the minutes of the
 lease that finished it, and how many leases it held: a trial with more than one resumed from
-a checkpoint, so its last lease's time is not the trial's (RESULTS gives times only for
-trials that ran in one lease).
+a checkpoint, or started again from step 0 on another machine, so its last lease's time is
+not the trial's (RESULTS gives times only for trials that ran in one lease).
 
-    python3 tools/trial_times.py sweeps/budget/journal.jsonl
+Then one line for the part as a whole: trials done of the sweep's (or of the part's, where
+`--only` ran it: those ever leased), the wall time during which at least one of its trials
+held a lease (the union of the lease intervals: what the part cost a machine), the lease
+minutes summed over trials (what it cost in trial slots), and the sessions it ran in (runs of
+leases with no gap longer than 20 minutes), each from its first lease to its last renewal in UTC (both read off expiries, so both
+late by the lease's time-to-live, which the durations do not feel).
+
+    python3 tools/trial_times.py sweeps/budget/journal.jsonl [MORE_JOURNALS…]
 """
 
+import datetime
 import json
 import sys
 
+SESSION_GAP_MS = 20 * 60 * 1000
 
-def main(path: str) -> None:
+
+def utc(ms: int) -> str:
+    t = datetime.datetime.fromtimestamp(ms / 1000, tz=datetime.timezone.utc)
+    return t.strftime("%Y-%m-%d %H:%M")
+
+
+def report(path: str) -> None:
     leases: dict[str, dict] = {}  # lease id → {trial, start, last}
     per_trial: dict[str, list[str]] = {}
     done: dict[str, dict] = {}
+    total = 0
     with open(path) as f:
         for line in f:
             e = json.loads(line)
             kind = e["event"]
-            if kind == "leased":
+            if kind == "created":
+                total = len(e["trials"])
+            elif kind == "leased":
                 leases[e["lease_id"]] = {
                     "trial": e["trial"],
                     "start": e["expires_unix_ms"],
@@ -36,6 +54,7 @@ def main(path: str) -> None:
                 leases[e["lease_id"]]["last"] = e["expires_unix_ms"]
             elif kind == "done":
                 done[e["trial"]] = e
+    print(f"== {path}")
     print(f"{'trial':<10} {'det %':>6} {'stoch %':>8} {'min':>6} leases")
     for trial, e in done.items():
         lease = leases.get(e["lease_id"])
@@ -44,9 +63,35 @@ def main(path: str) -> None:
         stoch_text = f"{100 * stoch:8.1f}" if stoch is not None else f"{'-':>8}"
         n = len(per_trial.get(trial, []))
         print(f"{trial:<10} {100 * e['score']:6.1f} {stoch_text} {minutes:6.1f} {n}")
+    if not leases:
+        print(f"part: 0 of {total} trials done, no lease yet")
+        return
+    # The union of the lease intervals, and its runs separated by long gaps (sessions).
+    spans = sorted((lease["start"], lease["last"]) for lease in leases.values())
+    merged: list[list[int]] = []
+    for start, last in spans:
+        if merged and start <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], last)
+        else:
+            merged.append([start, last])
+    busy_ms = sum(last - start for start, last in merged)
+    sessions: list[list[int]] = []
+    for start, last in merged:
+        if sessions and start - sessions[-1][1] <= SESSION_GAP_MS:
+            sessions[-1][1] = max(sessions[-1][1], last)
+        else:
+            sessions.append([start, last])
+    slot_ms = sum(lease["last"] - lease["start"] for lease in leases.values())
+    of = f"{len(per_trial)} leased" if len(per_trial) < total else f"{total} in the sweep"
+    print(
+        f"part: {len(done)} done ({of}); busy {busy_ms / 3.6e6:.2f} h wall, "
+        f"{slot_ms / 3.6e6:.2f} h in trial slots, {len(sessions)} session(s): "
+        + "; ".join(f"{utc(s)}–{utc(t)[11:]}" for s, t in sessions)
+    )
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit("usage: trial_times.py JOURNAL.jsonl")
-    main(sys.argv[1])
+    if len(sys.argv) < 2:
+        sys.exit("usage: trial_times.py JOURNAL.jsonl [MORE.jsonl…]")
+    for p in sys.argv[1:]:
+        report(p)
