@@ -18,6 +18,10 @@ leases with no gap longer than 20 minutes), each from its first lease to its las
 late by the lease's time-to-live, which the durations do not feel).
 
     python3 tools/trial_times.py sweeps/budget/journal.jsonl [MORE_JOURNALS…]
+    python3 tools/trial_times.py --table docs/results/journals/*/journal.jsonl
+
+`--table` prints only the part lines, as one Markdown table (RESULTS, "How long each part
+took").
 """
 
 import datetime
@@ -32,7 +36,7 @@ def utc(ms: int) -> str:
     return t.strftime("%Y-%m-%d %H:%M")
 
 
-def report(path: str) -> None:
+def report(path: str, table: bool = False) -> None:
     leases: dict[str, dict] = {}  # lease id → {trial, start, last}
     per_trial: dict[str, list[str]] = {}
     done: dict[str, dict] = {}
@@ -54,9 +58,10 @@ def report(path: str) -> None:
                 leases[e["lease_id"]]["last"] = e["expires_unix_ms"]
             elif kind == "done":
                 done[e["trial"]] = e
-    print(f"== {path}")
-    print(f"{'trial':<10} {'det %':>6} {'stoch %':>8} {'min':>6} leases")
-    for trial, e in done.items():
+    if not table:
+        print(f"== {path}")
+        print(f"{'trial':<10} {'det %':>6} {'stoch %':>8} {'min':>6} leases")
+    for trial, e in done.items() if not table else ():
         lease = leases.get(e["lease_id"])
         minutes = (lease["last"] - lease["start"]) / 60000 if lease else float("nan")
         stoch = e.get("stochastic_score")
@@ -64,7 +69,8 @@ def report(path: str) -> None:
         n = len(per_trial.get(trial, []))
         print(f"{trial:<10} {100 * e['score']:6.1f} {stoch_text} {minutes:6.1f} {n}")
     if not leases:
-        print(f"part: 0 of {total} trials done, no lease yet")
+        print(f"| {path} | 0 of {total} | — | — | — |" if table
+              else f"part: 0 of {total} trials done, no lease yet")
         return
     # The union of the lease intervals, and its runs separated by long gaps (sessions).
     spans = sorted((lease["start"], lease["last"]) for lease in leases.values())
@@ -83,15 +89,28 @@ def report(path: str) -> None:
             sessions.append([start, last])
     slot_ms = sum(lease["last"] - lease["start"] for lease in leases.values())
     of = f"{len(per_trial)} leased" if len(per_trial) < total else f"{total} in the sweep"
+    spans_text = "; ".join(f"{utc(s)}–{utc(t)[11:]}" for s, t in sessions)
+    if table:
+        name = path.rsplit("/", 2)[-2] if "/" in path else path
+        print(f"| {name} | {len(done)} of {total} | {busy_ms / 3.6e6:.2f} | "
+              f"{slot_ms / 3.6e6:.2f} | {len(sessions)}: {spans_text} |")
+        return
     print(
         f"part: {len(done)} done ({of}); busy {busy_ms / 3.6e6:.2f} h wall, "
         f"{slot_ms / 3.6e6:.2f} h in trial slots, {len(sessions)} session(s): "
-        + "; ".join(f"{utc(s)}–{utc(t)[11:]}" for s, t in sessions)
+        + spans_text
     )
 
 
 if __name__ == "__main__":
-    if len(sys.argv) < 2:
-        sys.exit("usage: trial_times.py JOURNAL.jsonl [MORE.jsonl…]")
-    for p in sys.argv[1:]:
-        report(p)
+    args = sys.argv[1:]
+    as_table = bool(args) and args[0] == "--table"
+    if as_table:
+        args = args[1:]
+    if not args:
+        sys.exit("usage: trial_times.py [--table] JOURNAL.jsonl [MORE.jsonl…]")
+    if as_table:
+        print("| part (journal) | trials done | busy h (wall) | h in trial slots | sessions (UTC) |")
+        print("|---|---|---|---|---|")
+    for p in args:
+        report(p, as_table)
