@@ -61,7 +61,8 @@ def report(path: str, table: bool = False) -> None:
     if not table:
         print(f"== {path}")
         print(f"{'trial':<10} {'det %':>6} {'stoch %':>8} {'min':>6} leases")
-    for trial, e in done.items() if not table else ():
+    rows = () if table else done.items()  # a table shows the part's line only
+    for trial, e in rows:
         lease = leases.get(e["lease_id"])
         minutes = (lease["last"] - lease["start"]) / 60000 if lease else float("nan")
         stoch = e.get("stochastic_score")
