@@ -10,12 +10,13 @@ lease that finished it, and how many leases it held: a trial with more than one 
 a checkpoint, or started again from step 0 on another machine, so its last lease's time is
 not the trial's (RESULTS gives times only for trials that ran in one lease).
 
-Then one line for the part as a whole: trials done of the sweep's (or of the part's, where
-`--only` ran it: those ever leased), the wall time during which at least one of its trials
-held a lease (the union of the lease intervals: what the part cost a machine), the lease
-minutes summed over trials (what it cost in trial slots), and the sessions it ran in (runs of
-leases with no gap longer than 20 minutes), each from its first lease to its last renewal in UTC (both read off expiries, so both
-late by the lease's time-to-live, which the durations do not feel).
+Then one line for the part as a whole: trials done of those its journal was created with
+(a part run with `--only` is created with its own trials only) and how many were ever
+leased, the wall time during which at least one of its trials held a lease (the union of the
+lease intervals: what the part cost a machine), the lease minutes summed over trials (what
+it cost in trial slots), and the sessions it ran in (runs of leases with no gap longer than
+20 minutes), each from its first lease to its last renewal in UTC (both read off expiries,
+so both late by the lease's time-to-live, which the durations do not feel).
 
     python3 tools/trial_times.py sweeps/budget/journal.jsonl [MORE_JOURNALS…]
     python3 tools/trial_times.py --table docs/results/journals/*/journal.jsonl
@@ -34,6 +35,17 @@ SESSION_GAP_MS = 20 * 60 * 1000
 def utc(ms: int) -> str:
     t = datetime.datetime.fromtimestamp(ms / 1000, tz=datetime.timezone.utc)
     return t.strftime("%Y-%m-%d %H:%M")
+
+
+def merge(spans: list[tuple[int, int]], gap_ms: int) -> list[list[int]]:
+    """Sorted intervals joined wherever the next starts at most `gap_ms` after one ends."""
+    runs: list[list[int]] = []
+    for start, last in sorted(spans):
+        if runs and start - runs[-1][1] <= gap_ms:
+            runs[-1][1] = max(runs[-1][1], last)
+        else:
+            runs.append([start, last])
+    return runs
 
 
 def report(path: str, table: bool = False) -> None:
@@ -69,35 +81,23 @@ def report(path: str, table: bool = False) -> None:
         stoch_text = f"{100 * stoch:8.1f}" if stoch is not None else f"{'-':>8}"
         n = len(per_trial.get(trial, []))
         print(f"{trial:<10} {100 * e['score']:6.1f} {stoch_text} {minutes:6.1f} {n}")
+    name = path.rsplit("/", 2)[-2] if "/" in path else path  # the part's directory
     if not leases:
-        print(f"| {path} | 0 of {total} | — | — | — |" if table
+        print(f"| {name} | 0 of {total} | — | — | — |" if table
               else f"part: 0 of {total} trials done, no lease yet")
         return
     # The union of the lease intervals, and its runs separated by long gaps (sessions).
-    spans = sorted((lease["start"], lease["last"]) for lease in leases.values())
-    merged: list[list[int]] = []
-    for start, last in spans:
-        if merged and start <= merged[-1][1]:
-            merged[-1][1] = max(merged[-1][1], last)
-        else:
-            merged.append([start, last])
-    busy_ms = sum(last - start for start, last in merged)
-    sessions: list[list[int]] = []
-    for start, last in merged:
-        if sessions and start - sessions[-1][1] <= SESSION_GAP_MS:
-            sessions[-1][1] = max(sessions[-1][1], last)
-        else:
-            sessions.append([start, last])
-    slot_ms = sum(lease["last"] - lease["start"] for lease in leases.values())
-    of = f"{len(per_trial)} leased" if len(per_trial) < total else f"{total} in the sweep"
+    spans = [(lease["start"], lease["last"]) for lease in leases.values()]
+    busy_ms = sum(last - start for start, last in merge(spans, 0))
+    sessions = merge(spans, SESSION_GAP_MS)
+    slot_ms = sum(last - start for start, last in spans)
     spans_text = "; ".join(f"{utc(s)}–{utc(t)[11:]}" for s, t in sessions)
     if table:
-        name = path.rsplit("/", 2)[-2] if "/" in path else path
         print(f"| {name} | {len(done)} of {total} | {busy_ms / 3.6e6:.2f} | "
               f"{slot_ms / 3.6e6:.2f} | {len(sessions)}: {spans_text} |")
         return
     print(
-        f"part: {len(done)} done ({of}); busy {busy_ms / 3.6e6:.2f} h wall, "
+        f"part: {len(done)} of {total} done ({len(per_trial)} leased); busy {busy_ms / 3.6e6:.2f} h wall, "
         f"{slot_ms / 3.6e6:.2f} h in trial slots, {len(sessions)} session(s): "
         + spans_text
     )
