@@ -6,6 +6,8 @@
 #   deploy/launch.sh deploy/sweeps/table3-drawer-open.toml [--workers 1] [--evaluators 1]
 #                    [--concurrent 1] [--eval-episodes 100] [--port 7447] [--resume]
 #                    [--only FIELD=VALUE[,VALUE…]]…   # a part of the sweep (`mcp sweep start --only`)
+#                    [--reuse SWEEP_DIR]…   # take the results of trials that sweep already ran
+#                                           # with the same seed and params (`--reuse` of `mcp sweep start`)
 # Multi-host: run `mcp router --listen tcp/0.0.0.0:7447` and this script's coordinator on one
 # host, then `mcp worker --router tcp/HOST:7447 --sweep <id>` and `mcp evaluator --router
 # tcp/HOST:7447` on the others (README, "Sweeps on several machines").
@@ -13,7 +15,7 @@ set -euo pipefail
 source "$(dirname "$0")/env.sh"
 SPEC=${1:?usage: deploy/launch.sh SWEEP.toml [--workers K] [--evaluators M] [--concurrent C] [--port P] [--resume]}
 shift
-WORKERS=1; EVALUATORS=1; CONCURRENT=1; PORT=7447; RESUME=0; EPISODES=100; ONLY=()
+WORKERS=1; EVALUATORS=1; CONCURRENT=1; PORT=7447; RESUME=0; EPISODES=100; ONLY=(); REUSE=()
 while [ $# -gt 0 ]; do
     case $1 in
         --workers) WORKERS=$2; shift 2 ;;
@@ -23,6 +25,7 @@ while [ $# -gt 0 ]; do
         --eval-episodes) EPISODES=$2; shift 2 ;;
         --resume) RESUME=1; shift ;;
         --only) ONLY+=(--only "$2"); shift 2 ;;
+        --reuse) REUSE+=(--reuse "$2"); shift 2 ;;
         *) echo "unknown argument $1" >&2; exit 2 ;;
     esac
 done
@@ -51,10 +54,12 @@ trap 'exit 130' INT TERM
 start router "$MCP_BIN" router --listen "$ENDPOINT"
 for _ in $(seq 100); do (exec 3<>"/dev/tcp/127.0.0.1/$PORT") 2>/dev/null && break; sleep 0.1; done
 if [ "$RESUME" = 1 ]; then
-    start coordinator "$MCP_BIN" sweep resume --dir "$DIR" --router "$ENDPOINT" --exit-when-finished
+    start coordinator "$MCP_BIN" sweep resume --dir "$DIR" --router "$ENDPOINT" --exit-when-finished \
+        "${REUSE[@]}"
 else
     # A resumed sweep's journal already holds the trials it runs (all, or the --only part).
-    start coordinator "$MCP_BIN" sweep start "$SPEC" "${ONLY[@]}" --dir "$DIR" --router "$ENDPOINT" --exit-when-finished
+    start coordinator "$MCP_BIN" sweep start "$SPEC" "${ONLY[@]}" --dir "$DIR" --router "$ENDPOINT" --exit-when-finished \
+        "${REUSE[@]}"
 fi
 start recorder "$MCP_BIN" recorder --router "$ENDPOINT" --dir "$DIR/runs"
 for i in $(seq "$EVALUATORS"); do

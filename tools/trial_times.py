@@ -8,7 +8,10 @@ lease to its last renewal is, to within one renewal interval (10 s), the time th
 For each finished trial it prints the deterministic and stochastic score, the minutes of the
 lease that finished it, and how many leases it held: a trial with more than one resumed from
 a checkpoint, or started again from step 0 on another machine, so its last lease's time is
-not the trial's (RESULTS gives times only for trials that ran in one lease).
+not the trial's (RESULTS gives times only for trials that ran in one lease). A trial whose
+result was reused from another sweep's journal (`sweep start --reuse`, event `reused`) ran
+there, not here: its row names the sweep and trial it came from, and it costs this part no
+time.
 
 Then one line for the part as a whole: trials done of those its journal was created with
 (a part run with `--only` is created with its own trials only) and how many were ever
@@ -68,13 +71,17 @@ def report(path: str, table: bool = False) -> None:
                 per_trial.setdefault(e["trial"], []).append(e["lease_id"])
             elif kind == "renewed" and e["lease_id"] in leases:
                 leases[e["lease_id"]]["last"] = e["expires_unix_ms"]
-            elif kind == "done":
+            elif kind in ("done", "reused"):
                 done[e["trial"]] = e
     if not table:
         print(f"== {path}")
         print(f"{'trial':<10} {'det %':>6} {'stoch %':>8} {'min':>6} leases")
     rows = () if table else done.items()  # a table shows the part's line only
     for trial, e in rows:
+        if e["event"] == "reused":
+            print(f"{trial:<10} {100 * e['score']:6.1f} {100 * e['stochastic_score']:8.1f} "
+                  f"reused from {e['from_sweep']}/{e['from_trial']}")
+            continue
         lease = leases.get(e["lease_id"])
         minutes = (lease["last"] - lease["start"]) / 60000 if lease else float("nan")
         stoch = e.get("stochastic_score")
@@ -82,9 +89,11 @@ def report(path: str, table: bool = False) -> None:
         n = len(per_trial.get(trial, []))
         print(f"{trial:<10} {100 * e['score']:6.1f} {stoch_text} {minutes:6.1f} {n}")
     name = path.rsplit("/", 2)[-2] if "/" in path else path  # the part's directory
+    reused = sum(e["event"] == "reused" for e in done.values())
+    done_text = f"{len(done)} of {total}" + (f" ({reused} reused)" if reused else "")
     if not leases:
-        print(f"| {name} | 0 of {total} | — | — | — |" if table
-              else f"part: 0 of {total} trials done, no lease yet")
+        print(f"| {name} | {done_text} | — | — | — |" if table
+              else f"part: {done_text} trials done, none leased")
         return
     # The union of the lease intervals, and its runs separated by long gaps (sessions).
     spans = [(lease["start"], lease["last"]) for lease in leases.values()]
@@ -93,11 +102,11 @@ def report(path: str, table: bool = False) -> None:
     slot_ms = sum(last - start for start, last in spans)
     spans_text = "; ".join(f"{utc(s)}–{utc(t)[11:]}" for s, t in sessions)
     if table:
-        print(f"| {name} | {len(done)} of {total} | {busy_ms / 3.6e6:.2f} | "
+        print(f"| {name} | {done_text} | {busy_ms / 3.6e6:.2f} | "
               f"{slot_ms / 3.6e6:.2f} | {len(sessions)}: {spans_text} |")
         return
     print(
-        f"part: {len(done)} of {total} done ({len(per_trial)} leased); busy {busy_ms / 3.6e6:.2f} h wall, "
+        f"part: {done_text} done ({len(per_trial)} leased); busy {busy_ms / 3.6e6:.2f} h wall, "
         f"{slot_ms / 3.6e6:.2f} h in trial slots, {len(sessions)} session(s): "
         + spans_text
     )

@@ -11,6 +11,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use mcp_integration::{Proc, mcp, router, small_dataset, wait_until};
+use mcp_proto::msg::ParamValue;
 use mcp_sweep::state::{Event, Journal, Status};
 
 fn log_has(path: &Path, needle: &str) -> bool {
@@ -340,4 +341,110 @@ fn report_writes_average_ranks_and_the_line_layout_from_a_real_journal() {
         err.contains("--budget-out") && err.contains("several configurations"),
         "{err}"
     );
+}
+
+/// `sweep start --reuse`: every trial of a new sweep that a committed journal (the budget
+/// sweep's Oracle and MR part on drawer-open) already ran, with the same seed and params,
+/// takes that result without a lease, the journal says where it came from, and the sweep
+/// finishes without a worker. A trial of other params (Oracle at 30k) is not taken.
+#[test]
+fn a_sweep_reuses_the_trials_another_sweep_ran_with_the_same_seed_and_params() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../docs/results/journals/budget-drawer-open-oracle-mr");
+    let fixed = r#"
+[fixed]
+task = "drawer-open"
+data = "data/drawer-open/dataset.npz"
+preferences = 1000
+snapshot_every = 1250
+"reward.epochs" = 100
+"dynamics.max_epochs" = 10
+"pt.epochs" = 20
+"#;
+    let runs = |steps: &[u32]| -> String {
+        let mut s = String::new();
+        for alg in ["oracle", "mr"] {
+            for n in steps {
+                s += &format!(
+                    "[[coupled.run]]\nalgorithm = \"{alg}\"\n\"mcp.steps\" = {n}\n\"iql.steps\" = {n}\n"
+                );
+            }
+        }
+        s
+    };
+    let (_router, endpoint) = router(dir);
+    let start = |name: &str, steps: &[u32]| {
+        let spec = dir.join(format!("{name}.toml"));
+        std::fs::write(
+            &spec,
+            format!("id = \"{name}\"\nseeds = [0, 1, 2]\n{fixed}{}", runs(steps)),
+        )
+        .unwrap();
+        let sdir = dir.join(name);
+        let log = dir.join(format!("{name}.log"));
+        let p = Proc::spawn(
+            &[
+                "sweep",
+                "start",
+                &spec.display().to_string(),
+                "--dir",
+                &sdir.display().to_string(),
+                "--router",
+                &endpoint,
+                "--exit-when-finished",
+                "--reuse",
+                &src.display().to_string(),
+            ],
+            &log,
+        );
+        (p, sdir, log)
+    };
+
+    // Oracle and MR at 20k on seeds 0–2: all six ran in the budget sweep (c002, c008).
+    let (mut p, sdir, log) = start("whole", &[20_000]);
+    p.wait_success(Duration::from_secs(60), &log);
+    assert!(log_has(&log, "reused 6 trial(s) done in sweep budget"));
+    let events = journal_events(&sdir.join("journal.jsonl"));
+    assert!(!events.iter().any(|e| matches!(e, Event::Leased { .. })));
+    let source = Journal::read(&src.join("journal.jsonl")).unwrap();
+    let state = Journal::read(&sdir.join("journal.jsonl")).unwrap();
+    assert!(state.is_finished());
+    for t in state.trials.values() {
+        let Status::Done {
+            score,
+            reused_from: Some((sweep, trial)),
+            ..
+        } = &t.status
+        else {
+            panic!("{}: {:?}", t.spec.trial_id, t.status)
+        };
+        assert_eq!(sweep.as_str(), "budget");
+        let there = &source.trials[trial];
+        assert_eq!(
+            (there.spec.seed, &there.spec.params),
+            (t.spec.seed, &t.spec.params)
+        );
+        let Status::Done { score: s, .. } = &there.status else {
+            panic!()
+        };
+        assert_eq!(score, s);
+    }
+    let csv = std::fs::read_to_string(sdir.join("results.csv")).unwrap();
+    assert_eq!(csv.matches(",reused,").count(), 6, "{csv}");
+
+    // At 30k no trial matches: nothing is reused and all twelve wait for a worker.
+    let (mut p, sdir, log) = start("longer", &[20_000, 30_000]);
+    wait_until(Duration::from_secs(60), || {
+        log_has(&log, "trials (6 done, 0 failed, 0 leased, 6 pending)")
+    });
+    p.signal("TERM");
+    wait_until(Duration::from_secs(30), || !p.is_running());
+    let state = Journal::read(&sdir.join("journal.jsonl")).unwrap();
+    assert_eq!(state.progress().done, 6);
+    assert!(state.trials.values().all(|t| match &t.status {
+        Status::Done { .. } => t.spec.params["iql.steps"] == ParamValue::Int(20_000),
+        s => *s == Status::Pending,
+    }));
 }

@@ -37,6 +37,12 @@ struct CoordArgs {
     /// Exit when every trial is done or failed.
     #[arg(long)]
     exit_when_finished: bool,
+    /// Another sweep's directory (repeatable): each pending trial with the same seed and
+    /// params as one done there takes that result instead of running again (journaled as
+    /// `reused`, naming the sweep and trial that ran it). A trial is its seed and params, so
+    /// this is the same run — if that sweep ran the same learner on the same data files.
+    #[arg(long, value_name = "DIR")]
+    reuse: Vec<PathBuf>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -145,6 +151,7 @@ fn coord_config(c: CoordArgs, default_dir: Option<PathBuf>) -> Result<Coordinato
         lease_ms: c.lease_ms,
         max_attempts: c.max_attempts,
         exit_when_finished: c.exit_when_finished,
+        reuse: c.reuse,
     })
 }
 

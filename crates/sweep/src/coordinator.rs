@@ -38,6 +38,9 @@ pub struct CoordinatorConfig {
     pub max_attempts: u32,
     /// Exit once every trial is done or failed.
     pub exit_when_finished: bool,
+    /// Other sweeps' directories whose done trials of the same seed and params stand for
+    /// this sweep's pending ones ([`SweepState::reusable`]), looked up at start and resume.
+    pub reuse: Vec<PathBuf>,
 }
 
 enum Ev {
@@ -86,6 +89,25 @@ pub fn resume(cfg: &CoordinatorConfig, stop: Arc<AtomicBool>) -> Result<SweepSta
     serve(journal, state, varying, cfg, stop, true)
 }
 
+/// Journals [`Event::Reused`] for the pending trials that a done trial of one of the sweeps
+/// in `from` (directories holding journal.jsonl) already ran.
+fn reuse(journal: &mut Journal, state: &mut SweepState, from: &[PathBuf]) -> Result<()> {
+    for dir in from {
+        let other = Journal::read(&dir.join("journal.jsonl"))?;
+        let events = state.reusable(&other);
+        for ev in &events {
+            journal.commit(state, ev)?;
+        }
+        println!(
+            "reused {} trial(s) done in sweep {} ({})",
+            events.len(),
+            other.sweep,
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
 fn serve(
     mut journal: Journal,
     mut state: SweepState,
@@ -94,6 +116,7 @@ fn serve(
     stop: Arc<AtomicBool>,
     resumed: bool,
 ) -> Result<SweepState> {
+    reuse(&mut journal, &mut state, &cfg.reuse)?;
     let session = match (&cfg.listen, &cfg.router) {
         (Some(l), _) => mcp_bus::open_router(l)?,
         (None, Some(r)) => mcp_bus::open_client(r)?,

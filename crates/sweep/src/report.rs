@@ -1092,7 +1092,8 @@ fn ordered(values: impl Iterator<Item = String>) -> Vec<String> {
     values.filter(|v| seen.insert(v.clone())).collect()
 }
 
-/// One CSV row per trial: id, seed, status, score, then every parameter.
+/// One CSV row per trial: id, seed, status (`done`, `reused` — done in another sweep, see
+/// [`Event::Reused`] — `failed`, `leased`, `pending`), score, attempts, then every parameter.
 pub fn trials_csv(state: &SweepState) -> String {
     let fields: BTreeSet<&String> = state
         .trials
@@ -1110,7 +1111,12 @@ pub fn trials_csv(state: &SweepState) -> String {
     for id in &state.order {
         let t = &state.trials[id];
         let (status, score) = match &t.status {
-            Status::Done { score, .. } => ("done", score.to_string()),
+            Status::Done {
+                score,
+                reused_from: None,
+                ..
+            } => ("done", score.to_string()),
+            Status::Done { score, .. } => ("reused", score.to_string()),
             Status::Failed { .. } => ("failed", String::new()),
             Status::Leased { .. } => ("leased", String::new()),
             Status::Pending => ("pending", String::new()),

@@ -14,6 +14,14 @@
 //! no cost, because the sweep as a whole had stopped (its machine or session ended) and
 //! nothing says the trial was at fault; its next lease still gets a new id, and the trial
 //! resumes from its checkpoint. A `Done` trial is never leased again.
+//!
+//! A pending trial can also end `Done` without a lease, [`Event::Reused`]: another sweep's
+//! journal holds a done trial of the same seed and params (`sweep start --reuse`). A trial
+//! is its seed and params and nothing else — the worker resolves the learner's config, the
+//! preference file and the run from them, and the evaluator's seeds do not depend on the
+//! sweep — so that trial's run is this one's, and running it again would repeat it. What
+//! the two journals cannot see is the binary and the data file's bytes: reuse only journals
+//! of the same learner on the same data (the sweep's docs record both).
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -79,6 +87,23 @@ pub enum Event {
         #[serde(default, skip_serializing_if = "ScoreBy::is_success")]
         score_by: ScoreBy,
     },
+    /// A pending trial's result taken from another sweep's journal, whose trial `from_trial`
+    /// of sweep `from_sweep` has the same seed and params and is done (worker and lease:
+    /// the ones it ran under there).
+    Reused {
+        trial: Id,
+        from_sweep: Id,
+        from_trial: Id,
+        worker: Id,
+        lease_id: Id,
+        score: f64,
+        curve: Vec<(u64, f64)>,
+        stochastic_score: f64,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        mixture_score: Option<f64>,
+        #[serde(default, skip_serializing_if = "ScoreBy::is_success")]
+        score_by: ScoreBy,
+    },
     /// Out of attempts.
     Failed {
         trial: Id,
@@ -104,6 +129,8 @@ pub enum Status {
         stochastic_score: f64,
         mixture_score: Option<f64>,
         score_by: ScoreBy,
+        /// (sweep, trial) whose run this result is, when it was [`Event::Reused`].
+        reused_from: Option<(Id, Id)>,
     },
     Failed {
         reason: String,
@@ -282,6 +309,38 @@ impl SweepState {
                     stochastic_score: *stochastic_score,
                     mixture_score: *mixture_score,
                     score_by: *score_by,
+                    reused_from: None,
+                };
+                Ok(())
+            }
+            Event::Reused {
+                trial,
+                from_sweep,
+                from_trial,
+                worker,
+                lease_id,
+                score,
+                curve,
+                stochastic_score,
+                mixture_score,
+                score_by,
+            } => {
+                let t = self
+                    .trials
+                    .get_mut(trial)
+                    .ok_or_else(|| StateError::UnknownTrial(trial.clone()))?;
+                if t.status != Status::Pending {
+                    return Err(StateError::NotPending(trial.clone()));
+                }
+                t.status = Status::Done {
+                    worker: worker.clone(),
+                    lease_id: lease_id.clone(),
+                    score: *score,
+                    curve: curve.clone(),
+                    stochastic_score: *stochastic_score,
+                    mixture_score: *mixture_score,
+                    score_by: *score_by,
+                    reused_from: Some((from_sweep.clone(), from_trial.clone())),
                 };
                 Ok(())
             }
@@ -298,6 +357,53 @@ impl SweepState {
                 Ok(())
             }
         }
+    }
+
+    /// [`Event::Reused`] for each pending trial of this sweep whose seed and params a done
+    /// trial of `other` has (the first such, in `other`'s order). A result `other` itself
+    /// reused keeps naming the sweep and trial that ran it.
+    pub fn reusable(&self, other: &SweepState) -> Vec<Event> {
+        self.order
+            .iter()
+            .filter(|id| self.trials[*id].status == Status::Pending)
+            .filter_map(|id| {
+                let spec = &self.trials[id].spec;
+                other.order.iter().find_map(|oid| {
+                    let o = &other.trials[oid];
+                    let Status::Done {
+                        worker,
+                        lease_id,
+                        score,
+                        curve,
+                        stochastic_score,
+                        mixture_score,
+                        score_by,
+                        reused_from,
+                    } = &o.status
+                    else {
+                        return None;
+                    };
+                    if o.spec.seed != spec.seed || o.spec.params != spec.params {
+                        return None;
+                    }
+                    let (from_sweep, from_trial) = reused_from
+                        .clone()
+                        .unwrap_or_else(|| (other.sweep.clone(), oid.clone()));
+                    Some(Event::Reused {
+                        trial: id.clone(),
+                        from_sweep,
+                        from_trial,
+                        worker: worker.clone(),
+                        lease_id: lease_id.clone(),
+                        score: *score,
+                        curve: curve.clone(),
+                        stochastic_score: *stochastic_score,
+                        mixture_score: *mixture_score,
+                        score_by: *score_by,
+                    })
+                })
+            })
+            .collect()
     }
 
     /// A lease for `worker` on the first pending trial, if any.
@@ -422,7 +528,7 @@ impl SweepState {
     pub fn is_recorded(&self, r: &TrialResult) -> bool {
         matches!(r.outcome, TrialOutcome::Done { .. })
             && self.trials.get(&r.trial_id).is_some_and(|t| {
-                matches!(&t.status, Status::Done { lease_id, worker, .. }
+                matches!(&t.status, Status::Done { lease_id, worker, reused_from: None, .. }
                     if *lease_id == r.lease_id && *worker == r.worker_id)
             })
     }
@@ -747,6 +853,7 @@ impl Journal {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use mcp_proto::msg::ParamValue;
     use std::collections::BTreeSet;
 
     fn id(s: &str) -> Id {
@@ -966,6 +1073,125 @@ mod tests {
             s.report(&late).unwrap_err(),
             StateError::StaleResult { .. }
         ));
+    }
+
+    /// A sweep of trials that differ in `steps`: (trial id, seed, steps) each.
+    fn sweep_of(sweep: &str, trials: &[(&str, u64, i64)]) -> SweepState {
+        SweepState::from_created(&Event::Created {
+            sweep: id(sweep),
+            trials: trials
+                .iter()
+                .map(|(t, seed, steps)| TrialSpec {
+                    sweep_id: id(sweep),
+                    trial_id: id(t),
+                    seed: *seed,
+                    params: BTreeMap::from([("steps".to_owned(), ParamValue::Int(*steps))]),
+                })
+                .collect(),
+            max_attempts: 2,
+            lease_ms: 1000,
+        })
+        .unwrap()
+    }
+
+    /// Runs every pending trial of `s` to `Done`, each scoring its steps / 100 000.
+    fn run_all(s: &mut SweepState) {
+        while let Some(l) = s.lease(&id("w"), 0) {
+            s.apply(&l).unwrap();
+            let Event::Leased { trial, .. } = &l else {
+                panic!()
+            };
+            let ParamValue::Int(steps) = s.trials[trial].spec.params["steps"] else {
+                panic!()
+            };
+            let d = s.report(&done(&l, steps as f64 / 1e5)).unwrap();
+            s.apply(&d).unwrap();
+        }
+    }
+
+    #[test]
+    fn a_trial_of_the_same_seed_and_params_done_elsewhere_is_reused_not_run() {
+        // `budget` ran 10k and 20k on seeds 0 and 1; `table` wants 20k on seeds 0, 1, 2 and
+        // 40k on seed 0.
+        let mut budget = sweep_of(
+            "budget",
+            &[
+                ("b10-s0", 0, 10_000),
+                ("b20-s0", 0, 20_000),
+                ("b20-s1", 1, 20_000),
+            ],
+        );
+        run_all(&mut budget);
+        let mut table = sweep_of(
+            "table",
+            &[
+                ("t20-s0", 0, 20_000),
+                ("t20-s1", 1, 20_000),
+                ("t20-s2", 2, 20_000),
+                ("t40-s0", 0, 40_000),
+            ],
+        );
+        // t20-s0 is leased already (a worker has it): only pending trials are reused, so its
+        // twin b20-s0 is not.
+        let l = table.lease(&id("w"), 0).unwrap();
+        table.apply(&l).unwrap();
+        let reused = table.reusable(&budget);
+        let names: Vec<_> = reused
+            .iter()
+            .map(|e| match e {
+                Event::Reused {
+                    trial,
+                    from_sweep,
+                    from_trial,
+                    score,
+                    ..
+                } => (
+                    trial.as_str(),
+                    from_sweep.as_str(),
+                    from_trial.as_str(),
+                    *score,
+                ),
+                _ => panic!("{e:?}"),
+            })
+            .collect();
+        assert_eq!(names, [("t20-s1", "budget", "b20-s1", 0.2)]);
+        for ev in &reused {
+            table.apply(ev).unwrap();
+        }
+        // A reused trial is done, is never leased, and cannot be reused twice.
+        assert!(matches!(
+            &table.trials[&id("t20-s1")].status,
+            Status::Done { score, stochastic_score, reused_from: Some((s, t)), .. }
+                if *score == 0.2 && *stochastic_score == 0.1 && s.as_str() == "budget" && t.as_str() == "b20-s1"
+        ));
+        assert_eq!(
+            table.apply(&reused[0]).unwrap_err(),
+            StateError::NotPending(id("t20-s1"))
+        );
+        assert!(table.reusable(&budget).is_empty());
+        // A reused result reused again names the run it came from, not the middle sweep.
+        let mut third = sweep_of("third", &[("x", 1, 20_000)]);
+        let again = third.reusable(&table);
+        assert!(
+            matches!(&again[..], [Event::Reused { from_sweep, from_trial, .. }]
+            if from_sweep.as_str() == "budget" && from_trial.as_str() == "b20-s1")
+        );
+        third.apply(&again[0]).unwrap();
+        assert!(third.is_finished());
+        // The journal's line replays to the same state.
+        let line = serde_json::to_string(&reused[0]).unwrap();
+        assert_eq!(serde_json::from_str::<Event>(&line).unwrap(), reused[0]);
+        // The worker that ran b20-s1 repeating its result is not a repeat for t20-s1.
+        let mut repeat = done(&l, 0.2);
+        repeat.trial_id = id("t20-s1");
+        repeat.lease_id = id("b20-s1-a1");
+        assert!(!table.is_recorded(&repeat));
+        // The rest run as usual.
+        let d = table.report(&done(&l, 0.2)).unwrap();
+        table.apply(&d).unwrap();
+        run_all(&mut table);
+        assert!(table.is_finished());
+        assert_eq!(table.progress().done, 4);
     }
 
     #[test]
