@@ -448,3 +448,22 @@ snapshot_every = 1250
         s => *s == Status::Pending,
     }));
 }
+
+/// `mcp sweep plan … | head`: a reader that stops early ends the plan quietly (exit 0, no
+/// panic on the broken pipe). The pipe's read end is closed before the plan is written.
+#[test]
+fn a_plan_read_in_part_ends_quietly() {
+    let spec = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/sweeps/table2.toml");
+    let mut child = mcp()
+        .args(["sweep", "plan"])
+        .arg(&spec)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}

@@ -213,15 +213,15 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
         SweepCommand::Plan { spec, only, json } => {
             let mut s = SweepSpec::load(&spec)?;
             s.retain_filters(&only)?;
+            let mut lines = Vec::new();
             if json {
                 for t in &s.trials {
-                    println!(
-                        "{}",
-                        serde_json::to_string(&t.to_spec(&s.id)).context("encoding a trial")?
+                    lines.push(
+                        serde_json::to_string(&t.to_spec(&s.id)).context("encoding a trial")?,
                     );
                 }
             } else {
-                println!(
+                lines.push(format!(
                     "sweep {}: {} trials = {} configurations × {} seeds; varying: {}",
                     s.id,
                     s.trials.len(),
@@ -232,13 +232,28 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
                     } else {
                         s.varying.join(", ")
                     }
-                );
-                for line in s.describe_trials() {
-                    println!("  {line}");
-                }
+                ));
+                lines.extend(s.describe_trials().into_iter().map(|l| format!("  {l}")));
             }
-            Ok(())
+            print_lines(&lines)
         }
+    }
+}
+
+/// Prints `lines` to stdout; a reader that stops early (`mcp sweep plan … | head`) ends the
+/// output quietly instead of panicking on the broken pipe.
+fn print_lines(lines: &[String]) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    for l in lines {
+        match writeln!(out, "{l}") {
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
+            r => r.context("writing the plan")?,
+        }
+    }
+    match out.flush() {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r.context("writing the plan"),
     }
 }
 
