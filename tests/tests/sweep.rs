@@ -413,7 +413,7 @@ snapshot_every = 1250
     assert!(state.is_finished());
     for t in state.trials.values() {
         let Status::Done {
-            score,
+            scores,
             reused_from: Some((sweep, trial)),
             ..
         } = &t.status
@@ -426,10 +426,10 @@ snapshot_every = 1250
             (there.spec.seed, &there.spec.params),
             (t.spec.seed, &t.spec.params)
         );
-        let Status::Done { score: s, .. } = &there.status else {
+        let Status::Done { scores: s, .. } = &there.status else {
             panic!()
         };
-        assert_eq!(score, s);
+        assert_eq!(scores, s);
     }
     let csv = std::fs::read_to_string(sdir.join("results.csv")).unwrap();
     assert_eq!(csv.matches(",reused,").count(), 6, "{csv}");

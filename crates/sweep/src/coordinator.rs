@@ -412,10 +412,13 @@ fn describe_end(ev: &Event) -> String {
     match ev {
         Event::Done {
             trial,
-            score,
+            scores,
             worker,
             ..
-        } => format!("{trial} done by {worker}: score {:.1} %", 100.0 * score),
+        } => format!(
+            "{trial} done by {worker}: score {:.1} %",
+            100.0 * scores.score
+        ),
         Event::Returned { trial, reason, .. } => format!("{trial} back to pending ({reason})"),
         Event::Released { trial, reason, .. } => {
             format!("{trial} back to pending, no attempt charged ({reason})")

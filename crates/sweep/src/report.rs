@@ -155,19 +155,12 @@ pub fn per_config(state: &SweepState) -> Vec<ConfigResult> {
         };
         let c = &mut out[idx];
         match &t.status {
-            Status::Done {
-                score,
-                curve,
-                stochastic_score,
-                mixture_score,
-                score_by,
-                ..
-            } => {
-                c.score_by = *score_by;
-                c.scores.push((t.spec.seed, *score));
-                c.stochastic_scores.push(*stochastic_score);
-                c.mixture_scores.extend(*mixture_score);
-                c.curves.push((t.spec.seed, curve.clone()));
+            Status::Done { scores: s, .. } => {
+                c.score_by = s.score_by;
+                c.scores.push((t.spec.seed, s.score));
+                c.stochastic_scores.push(s.stochastic_score);
+                c.mixture_scores.extend(s.mixture_score);
+                c.curves.push((t.spec.seed, s.curve.clone()));
             }
             Status::Failed { .. } => c.failed += 1,
             _ => c.unfinished += 1,
@@ -1112,11 +1105,17 @@ pub fn trials_csv(state: &SweepState) -> String {
         let t = &state.trials[id];
         let (status, score) = match &t.status {
             Status::Done {
-                score,
-                reused_from: None,
+                scores,
+                reused_from,
                 ..
-            } => ("done", score.to_string()),
-            Status::Done { score, .. } => ("reused", score.to_string()),
+            } => (
+                if reused_from.is_some() {
+                    "reused"
+                } else {
+                    "done"
+                },
+                scores.score.to_string(),
+            ),
             Status::Failed { .. } => ("failed", String::new()),
             Status::Leased { .. } => ("leased", String::new()),
             Status::Pending => ("pending", String::new()),
@@ -1160,7 +1159,7 @@ pub fn results_json(results: &[ConfigResult]) -> serde_json::Value {
 mod tests {
     use super::*;
     use crate::spec::SweepSpec;
-    use crate::state::Event;
+    use crate::state::{Event, Scores};
     use mcp_proto::keys::Id;
 
     fn finished_state() -> SweepState {
@@ -1219,11 +1218,13 @@ task = "lever-pull"
                     trial: tid.clone(),
                     lease_id,
                     worker: w.clone(),
-                    score,
-                    curve,
-                    stochastic_score: score / 2.0,
-                    mixture_score: mixture(i),
-                    score_by: Default::default(),
+                    scores: Scores {
+                        score,
+                        curve,
+                        stochastic_score: score / 2.0,
+                        mixture_score: mixture(i),
+                        score_by: Default::default(),
+                    },
                 },
                 None => Event::Failed {
                     trial: tid.clone(),

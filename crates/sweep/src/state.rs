@@ -34,6 +34,23 @@ use serde::{Deserialize, Serialize};
 
 use crate::{Result, SweepError};
 
+/// What a done trial scored: the result fields of a `done` (and a `reused`) line.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Scores {
+    pub score: f64,
+    pub curve: Vec<(u64, f64)>,
+    /// Journals written before stochastic success was kept read as 0.
+    #[serde(default)]
+    pub stochastic_score: f64,
+    /// The mixture of iterates' score, for runs that output one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mixture_score: Option<f64>,
+    /// What the scores are: success rates (written as nothing, as journals before it) or
+    /// average total returns.
+    #[serde(default, skip_serializing_if = "ScoreBy::is_success")]
+    pub score_by: ScoreBy,
+}
+
 /// One line of the journal.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "event", rename_all = "snake_case")]
@@ -74,18 +91,8 @@ pub enum Event {
         trial: Id,
         lease_id: Id,
         worker: Id,
-        score: f64,
-        curve: Vec<(u64, f64)>,
-        /// Journals written before stochastic success was kept read as 0.
-        #[serde(default)]
-        stochastic_score: f64,
-        /// The mixture of iterates' score, for runs that output one.
-        #[serde(default, skip_serializing_if = "Option::is_none")]
-        mixture_score: Option<f64>,
-        /// What the scores are: success rates (written as nothing, as journals before it) or
-        /// average total returns.
-        #[serde(default, skip_serializing_if = "ScoreBy::is_success")]
-        score_by: ScoreBy,
+        #[serde(flatten)]
+        scores: Scores,
     },
     /// A pending trial's result taken from another sweep's journal, whose trial `from_trial`
     /// of sweep `from_sweep` has the same seed and params and is done (worker and lease:
@@ -96,13 +103,8 @@ pub enum Event {
         from_trial: Id,
         worker: Id,
         lease_id: Id,
-        score: f64,
-        curve: Vec<(u64, f64)>,
-        stochastic_score: f64,
-        #[serde(default, skip_serializing_if = "Option::is_none")]
-        mixture_score: Option<f64>,
-        #[serde(default, skip_serializing_if = "ScoreBy::is_success")]
-        score_by: ScoreBy,
+        #[serde(flatten)]
+        scores: Scores,
     },
     /// Out of attempts.
     Failed {
@@ -124,11 +126,7 @@ pub enum Status {
         worker: Id,
         /// The lease the recorded result came under.
         lease_id: Id,
-        score: f64,
-        curve: Vec<(u64, f64)>,
-        stochastic_score: f64,
-        mixture_score: Option<f64>,
-        score_by: ScoreBy,
+        scores: Scores,
         /// (sweep, trial) whose run this result is, when it was [`Event::Reused`].
         reused_from: Option<(Id, Id)>,
     },
@@ -228,6 +226,18 @@ impl SweepState {
             .ok_or_else(|| StateError::UnknownTrial(trial.clone()))
     }
 
+    /// The trial, for an event that needs it pending (a lease, a reuse).
+    fn pending(&mut self, trial: &Id) -> std::result::Result<&mut TrialState, StateError> {
+        let t = self
+            .trials
+            .get_mut(trial)
+            .ok_or_else(|| StateError::UnknownTrial(trial.clone()))?;
+        if t.status != Status::Pending {
+            return Err(StateError::NotPending(trial.clone()));
+        }
+        Ok(t)
+    }
+
     /// Applies an event; an event that does not fit the state (a journal edited by hand, a
     /// bug) is an error rather than a silent change.
     pub fn apply(&mut self, ev: &Event) -> std::result::Result<(), StateError> {
@@ -240,13 +250,7 @@ impl SweepState {
                 attempt,
                 expires_unix_ms,
             } => {
-                let t = self
-                    .trials
-                    .get_mut(trial)
-                    .ok_or_else(|| StateError::UnknownTrial(trial.clone()))?;
-                if t.status != Status::Pending {
-                    return Err(StateError::NotPending(trial.clone()));
-                }
+                let t = self.pending(trial)?;
                 t.attempts = *attempt;
                 t.status = Status::Leased {
                     lease_id: lease_id.clone(),
@@ -294,21 +298,13 @@ impl SweepState {
                 trial,
                 lease_id,
                 worker,
-                score,
-                curve,
-                stochastic_score,
-                mixture_score,
-                score_by,
+                scores,
             } => {
                 let t = self.held(trial, lease_id, "result")?;
                 t.status = Status::Done {
                     worker: worker.clone(),
                     lease_id: lease_id.clone(),
-                    score: *score,
-                    curve: curve.clone(),
-                    stochastic_score: *stochastic_score,
-                    mixture_score: *mixture_score,
-                    score_by: *score_by,
+                    scores: scores.clone(),
                     reused_from: None,
                 };
                 Ok(())
@@ -319,27 +315,13 @@ impl SweepState {
                 from_trial,
                 worker,
                 lease_id,
-                score,
-                curve,
-                stochastic_score,
-                mixture_score,
-                score_by,
+                scores,
             } => {
-                let t = self
-                    .trials
-                    .get_mut(trial)
-                    .ok_or_else(|| StateError::UnknownTrial(trial.clone()))?;
-                if t.status != Status::Pending {
-                    return Err(StateError::NotPending(trial.clone()));
-                }
+                let t = self.pending(trial)?;
                 t.status = Status::Done {
                     worker: worker.clone(),
                     lease_id: lease_id.clone(),
-                    score: *score,
-                    curve: curve.clone(),
-                    stochastic_score: *stochastic_score,
-                    mixture_score: *mixture_score,
-                    score_by: *score_by,
+                    scores: scores.clone(),
                     reused_from: Some((from_sweep.clone(), from_trial.clone())),
                 };
                 Ok(())
@@ -373,11 +355,7 @@ impl SweepState {
                     let Status::Done {
                         worker,
                         lease_id,
-                        score,
-                        curve,
-                        stochastic_score,
-                        mixture_score,
-                        score_by,
+                        scores,
                         reused_from,
                     } = &o.status
                     else {
@@ -395,11 +373,7 @@ impl SweepState {
                         from_trial,
                         worker: worker.clone(),
                         lease_id: lease_id.clone(),
-                        score: *score,
-                        curve: curve.clone(),
-                        stochastic_score: *stochastic_score,
-                        mixture_score: *mixture_score,
-                        score_by: *score_by,
+                        scores: scores.clone(),
                     })
                 })
             })
@@ -508,11 +482,13 @@ impl SweepState {
                 trial: r.trial_id.clone(),
                 lease_id: r.lease_id.clone(),
                 worker: r.worker_id.clone(),
-                score: *score,
-                curve: curve.clone(),
-                stochastic_score: *stochastic_score,
-                mixture_score: *mixture_score,
-                score_by: *score_by,
+                scores: Scores {
+                    score: *score,
+                    curve: curve.clone(),
+                    stochastic_score: *stochastic_score,
+                    mixture_score: *mixture_score,
+                    score_by: *score_by,
+                },
             },
             TrialOutcome::Failed { reason } => self.end_attempt(
                 &r.trial_id,
@@ -608,7 +584,10 @@ impl SweepState {
                 Status::Pending => p.pending += 1,
                 Status::Leased { .. } => p.leased += 1,
                 Status::Failed { .. } => p.failed += 1,
-                Status::Done { score, .. } => {
+                Status::Done {
+                    scores: Scores { score, .. },
+                    ..
+                } => {
                     p.done += 1;
                     if p.best_score.is_none_or(|b| *score > b) {
                         p.best_score = Some(*score);
@@ -1143,13 +1122,13 @@ mod tests {
                     trial,
                     from_sweep,
                     from_trial,
-                    score,
+                    scores,
                     ..
                 } => (
                     trial.as_str(),
                     from_sweep.as_str(),
                     from_trial.as_str(),
-                    *score,
+                    scores.score,
                 ),
                 _ => panic!("{e:?}"),
             })
@@ -1161,8 +1140,8 @@ mod tests {
         // A reused trial is done, is never leased, and cannot be reused twice.
         assert!(matches!(
             &table.trials[&id("t20-s1")].status,
-            Status::Done { score, stochastic_score, reused_from: Some((s, t)), .. }
-                if *score == 0.2 && *stochastic_score == 0.1 && s.as_str() == "budget" && t.as_str() == "b20-s1"
+            Status::Done { scores, reused_from: Some((s, t)), .. }
+                if scores.score == 0.2 && scores.stochastic_score == 0.1 && s.as_str() == "budget" && t.as_str() == "b20-s1"
         ));
         assert_eq!(
             table.apply(&reused[0]).unwrap_err(),
@@ -1234,6 +1213,25 @@ mod tests {
             combine(&[a, other]).unwrap_err(),
             StateError::OtherSweep { part: 2, .. }
         ));
+    }
+
+    #[test]
+    fn done_lines_read_and_write_as_journals_have_them() {
+        // A line of a committed journal is written back byte for byte; a line from before
+        // stochastic success was kept reads it as 0 and a mixture run's keeps its score.
+        let line = r#"{"event":"done","trial":"c024-s0","lease_id":"c024-s0-a1","worker":"worker-1","score":0.6080000000000001,"curve":[[0,0.0],[10000,0.92]],"stochastic_score":0.6240000000000001}"#;
+        let ev: Event = serde_json::from_str(line).unwrap();
+        assert_eq!(serde_json::to_string(&ev).unwrap(), line);
+        let old =
+            r#"{"event":"done","trial":"t","lease_id":"t-a1","worker":"w","score":1,"curve":[]}"#;
+        let Event::Done { scores, .. } = serde_json::from_str(old).unwrap() else {
+            panic!()
+        };
+        assert_eq!((scores.score, scores.stochastic_score), (1.0, 0.0));
+        let mix = r#"{"event":"reused","trial":"t","from_sweep":"b","from_trial":"u","worker":"w","lease_id":"u-a1","score":0.5,"curve":[],"stochastic_score":0.25,"mixture_score":0.75}"#;
+        let ev: Event = serde_json::from_str(mix).unwrap();
+        assert!(matches!(&ev, Event::Reused { scores, .. } if scores.mixture_score == Some(0.75)));
+        assert_eq!(serde_json::to_string(&ev).unwrap(), mix);
     }
 
     #[test]
