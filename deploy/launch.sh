@@ -12,6 +12,9 @@
 # host, then `mcp worker --router tcp/HOST:7447 --sweep <id>` and `mcp evaluator --router
 # tcp/HOST:7447` on the others (README, "Sweeps on several machines").
 set -euo pipefail
+# The whole script is one block, read before it runs: a sweep runs for hours from this file,
+# and bash would otherwise read an edited file at the old offsets when the sweep ends.
+{
 source "$(dirname "$0")/env.sh"
 SPEC=${1:?usage: deploy/launch.sh SWEEP.toml [--workers K] [--evaluators M] [--concurrent C] [--port P] [--resume]}
 shift
@@ -84,3 +87,5 @@ echo "  logs and pids: $NODES/    watch: $MCP_BIN watch --router $ENDPOINT"
 echo "  stop: Ctrl-C here or deploy/stop.sh $DIR; resume later: deploy/launch.sh $SPEC --resume"
 while kill -0 "$(cat "$NODES/coordinator.pid")" 2>/dev/null; do sleep 2; done
 grep -A100 "^# Sweep" "$NODES/coordinator.log" || tail -n 20 "$NODES/coordinator.log"
+exit
+}

@@ -26,6 +26,9 @@
 # A part of a line, budget or sensitivity layout (fig1a, fig2b, budget, table3, table11) is reported in its
 # sweep directory only; `mcp sweep combine` joins the parts' directories for the whole report.
 set -euo pipefail
+# The whole script is one block, read before it runs: a sweep runs for hours from this file,
+# and bash would otherwise read an edited file at the old offsets when the sweep ends.
+{
 source "$(dirname "$0")/env.sh"
 cd "$MCP_ROOT"
 TABLE=${1:?usage: deploy/sweep-table.sh table2|budget|table3|table3-sweep-into|table11|fig1a|fig2a|fig2b|variants|table8 [launch.sh options]}
@@ -126,3 +129,5 @@ for f in "sweeps/$ID"/curves-*.png "sweeps/$ID"/lines-*.png "sweeps/$ID"/budget-
 done
 if [ -e "sweeps/$ID/curves.png" ]; then cp "sweeps/$ID/curves.png" "docs/figures/$TABLE-curves.png"; fi
 echo "==> figures in docs/figures/$TABLE-*.png"
+exit
+}
