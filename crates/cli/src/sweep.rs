@@ -245,13 +245,11 @@ pub fn sweep(a: SweepArgs) -> Result<()> {
 fn print_lines(lines: &[String]) -> Result<()> {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
-    for l in lines {
-        match writeln!(out, "{l}") {
-            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
-            r => r.context("writing the plan")?,
-        }
-    }
-    match out.flush() {
+    let written = lines
+        .iter()
+        .try_for_each(|l| writeln!(out, "{l}"))
+        .and_then(|()| out.flush());
+    match written {
         Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
         r => r.context("writing the plan"),
     }
