@@ -17,6 +17,7 @@ window holds the steps (w0, w0 + window].
 """
 
 import argparse
+import collections
 import csv
 import json
 import os
@@ -35,11 +36,8 @@ def windows(run_dir, keys, width):
         sys.exit(f"{run_dir}: no training_metrics lines in metrics.jsonl")
     # The policy phase is the one with the most lines: the pre-training phases log their own
     # steps, and a run's last line (`done`) repeats its last step.
-    counts = {}
-    for m in metrics:
-        counts[m.get("phase")] = counts.get(m.get("phase"), 0) + 1
-    counts.pop("done", None)
-    phase = max(counts, key=counts.get)
+    counts = collections.Counter(m.get("phase") for m in metrics if m.get("phase") != "done")
+    phase = counts.most_common(1)[0][0]
     metrics = [m for m in metrics if m.get("phase") == phase]
     with open(os.path.join(run_dir, "evals.csv")) as f:
         evals = [(int(r["step"]), float(r["success_rate"]) * 100) for r in csv.DictReader(f)]
