@@ -184,7 +184,7 @@ pub enum LayoutError {
 
 /// A markdown table with one row per value of `row_field` and one column per value of
 /// `col_field`; each cell is mean ± std (%) over seeds. The best two cells of a row are
-/// marked (**best**, _second_). Every other field must be the same across the table's
+/// marked (**best**, _second_), reference algorithms ([`is_reference`]) left out. Every other field must be the same across the table's
 /// cells, so that a cell is one configuration.
 pub fn pivot_markdown(
     results: &[ConfigResult],
@@ -216,7 +216,13 @@ pub fn pivot_markdown(
                     .map(|m| m.0)
             })
             .collect();
-        let mut ranked: Vec<f64> = means.iter().flatten().copied().collect();
+        // The best two of the compared methods; a reference column (Oracle) is not one.
+        let mut ranked: Vec<f64> = cols
+            .iter()
+            .zip(&means)
+            .filter(|(c, _)| !is_reference(col_field, c))
+            .filter_map(|(_, m)| *m)
+            .collect();
         ranked.sort_by(|a, b| b.total_cmp(a));
         let cells_md: Vec<String> = cols
             .iter()
@@ -226,6 +232,7 @@ pub fn pivot_markdown(
                     .get(&(r.clone(), c.clone()))
                     .map_or_else(|| "—".into(), |x| x.cell());
                 match m {
+                    _ if is_reference(col_field, c) => cell,
                     Some(v) if ranked.first() == Some(v) => format!("**{cell}**"),
                     Some(v) if ranked.get(1) == Some(v) => format!("_{cell}_"),
                     _ => cell,
@@ -401,13 +408,14 @@ pub fn fixed_params(results: &[ConfigResult]) -> BTreeMap<String, serde_json::Va
 }
 
 /// The label of a configuration's row in a comparison: the values of the varying fields
-/// other than `col` and `data` (a task's dataset is coupled to it), the task first, e.g.
+/// other than `col`, `data` (a task's dataset is coupled to it) and the [`STEP_KEYS`] (each
+/// algorithm has its own budget, which the caption and `steps` give), the task first, e.g.
 /// `drawer-open-500`.
 fn row_label(c: &ConfigResult, varying: &[String], col: &str) -> String {
     // The task first, as the paper writes its rows (`drawer-open-500`).
     let mut fields: Vec<&String> = varying
         .iter()
-        .filter(|f| *f != col && *f != "data")
+        .filter(|f| *f != col && *f != "data" && !STEP_KEYS.contains(&f.as_str()))
         .collect();
     fields.sort_by_key(|f| *f != "task");
     let parts: Vec<String> = fields.iter().map(|f| text(&c.params, f)).collect();
@@ -488,15 +496,24 @@ pub fn comparison_json(results: &[ConfigResult], varying: &[String]) -> serde_js
     json!({ "fixed": fixed_params(results), "entries": entries })
 }
 
-/// The fields of a [`comparison_json`] entry that hold its result, not its configuration.
+/// The fields of a [`comparison_json`] entry that hold its result, not its configuration:
+/// all that [`scores_entry`] writes, where it was shared from, and when it was measured.
 const RESULT_FIELDS: &[&str] = &[
     SHARED_FROM,
     "mean",
     "std",
+    "stochastic_mean",
+    "stochastic_std",
+    "stochastic_scores",
+    "score_by",
+    "mixture_mean",
+    "mixture_std",
+    "mixture_scores",
     "seeds",
     "scores",
     "failed",
     "unfinished",
+    "read_off_steps",
     "measured",
 ];
 
@@ -515,8 +532,29 @@ fn entry_key(e: &serde_json::Value) -> BTreeMap<String, String> {
 /// of `old` (the same table written earlier) for configurations `new` has none of, so that
 /// a table whose rows were measured on different days is one file. Entries of `new` replace
 /// those of `old` with the same configuration. A carried entry keeps its `measured` date
-/// (null when the earlier file did not record one). Returns how many were carried.
+/// (null when the earlier file did not record one), and so does a replacing entry whose
+/// seeds and scores are the old one's (the same trials, re-derived from their journal).
+/// Returns how many were carried.
 pub fn merge_comparison(new: &mut serde_json::Value, old: &serde_json::Value) -> usize {
+    let same_trials = |a: &serde_json::Value, b: &serde_json::Value| {
+        ["seeds", "scores", "stochastic_scores"]
+            .iter()
+            .all(|k| a.get(k) == b.get(k))
+    };
+    for e in new["entries"].as_array_mut().into_iter().flatten() {
+        let key = entry_key(e);
+        let earlier = old["entries"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .find(|o| entry_key(o) == key && same_trials(o, e))
+            .and_then(|o| o.get("measured"))
+            .filter(|m| !m.is_null())
+            .cloned();
+        if let Some(m) = earlier {
+            e["measured"] = m;
+        }
+    }
     let have: BTreeSet<BTreeMap<String, String>> = new["entries"]
         .as_array()
         .into_iter()
@@ -676,6 +714,10 @@ pub fn budget_caption(state: &SweepState) -> String {
     )
 }
 
+/// The config keys a run's gradient-step count is read from: `mcp.steps` by MCP and its
+/// variants, `iql.steps` by the baselines ([`crate::spec::learner_config`] decides which).
+pub const STEP_KEYS: [&str; 2] = ["mcp.steps", "iql.steps"];
+
 /// The x field of the budget layout: each configuration's own gradient-step count, whichever
 /// config key its algorithm reads it from (`mcp.steps` for MCP and its variants, `iql.steps`
 /// for the baselines; [`crate::spec::learner_config`] decides).
@@ -696,8 +738,9 @@ pub fn with_budget(results: &[ConfigResult]) -> Vec<ConfigResult> {
         .map(|c| {
             let mut c = c.clone();
             let resolved = resolved_steps(&c.params, 0).map(|(_, n, anneals)| (n, anneals));
-            c.params.remove("mcp.steps");
-            c.params.remove("iql.steps");
+            for k in STEP_KEYS {
+                c.params.remove(k);
+            }
             if let Some((n, _)) = resolved {
                 c.params.insert(BUDGET_X.into(), ParamValue::Int(n as i64));
             }
@@ -929,6 +972,13 @@ pub fn variants_json(results: &[ConfigResult]) -> serde_json::Value {
 /// shows that result in every preference row ([`share_preference_free`]).
 pub const PREFERENCE_FREE: &[&str] = &["oracle", "bc"];
 
+/// Whether the `field = value` column of a table is a reference, not a compared method: the
+/// [`PREFERENCE_FREE`] algorithms. As in the paper's Table 2, a reference is shown in every
+/// row but neither marked best two nor ranked ("—" in the average-rank rows).
+pub fn is_reference(field: &str, value: &str) -> bool {
+    field == "algorithm" && PREFERENCE_FREE.contains(&value)
+}
+
 /// Copies each [`PREFERENCE_FREE`] configuration into every `preferences` row of the table
 /// that has none of its own for that algorithm (same other fields), so that a sweep can run
 /// Oracle once per task and seed and still fill both of Table 2's rows. The copies keep
@@ -975,9 +1025,14 @@ const SHARED_FROM: &str = "shared_from";
 /// The paper's average rank: within each row (one `(row, group)` pair, e.g. a task at one
 /// preference count), the `col` values (algorithms) are ranked by mean, best 1, ties sharing
 /// the mean of their places; a row counts only when every column of the table has a mean
-/// in it. Returns per group and `"all"` the mean rank of each column, and how many rows
-/// were ranked.
+/// in it. Reference algorithms ([`is_reference`]: Oracle) are not ranked. Returns per group
+/// and `"all"` the mean rank of each column, and how many rows were ranked.
 pub fn average_ranks(cells: &[(String, String, String, f64)]) -> serde_json::Value {
+    let cells: Vec<&(String, String, String, f64)> = cells
+        .iter()
+        .filter(|c| !is_reference("algorithm", &c.2))
+        .collect();
+    let cells = cells.as_slice();
     let cols = ordered(cells.iter().map(|c| c.2.clone()));
     let rows = ordered(cells.iter().map(|c| format!("{}\u{1f}{}", c.0, c.1)));
     let mut by_group: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
@@ -1046,10 +1101,12 @@ pub fn comparison_ranks(j: &serde_json::Value, col: &str) -> serde_json::Value {
 }
 
 /// Trials done, failed and in all of a [`comparison_json`]'s entries, and whether every
-/// entry is finished (no failed or unfinished seed).
+/// entry is finished (no failed or unfinished seed). A [`share_preference_free`] copy is
+/// not a trial of its own: its trials are counted once, in the row they ran in.
 pub fn comparison_progress(j: &serde_json::Value) -> (usize, usize, usize, bool) {
     let (mut done, mut failed, mut open) = (0, 0, 0);
-    for e in j["entries"].as_array().into_iter().flatten() {
+    let ran = |e: &&serde_json::Value| e.get(SHARED_FROM).is_none();
+    for e in j["entries"].as_array().into_iter().flatten().filter(ran) {
         done += e["scores"].as_array().map_or(0, Vec::len);
         failed += e["failed"].as_u64().unwrap_or(0) as usize;
         open += e["unfinished"].as_u64().unwrap_or(0) as usize;
@@ -1465,9 +1522,26 @@ data = "d.npz"
         assert_eq!(e[0]["seeds"], json!([0, 1]));
         // A part of the table (the lever-pull row, run later with --only) merged into the
         // earlier file: its entries replace the earlier ones, the others are carried.
+        // Every field of an entry is its configuration's (varying) or its result's.
+        for e in e {
+            for k in e.as_object().unwrap().keys() {
+                assert!(
+                    varying.contains(k) || RESULT_FIELDS.contains(&k.as_str()),
+                    "{k} is neither"
+                );
+            }
+        }
         let mut earlier = j.clone();
+        for e in earlier["entries"].as_array_mut().unwrap() {
+            e["measured"] = json!("2026-12-01");
+        }
         earlier["entries"][0]["mean"] = json!(0.99);
         earlier["entries"][3]["unfinished"] = json!(2);
+        // Other stochastic scores are still the same configuration: replaced, not doubled.
+        assert_eq!(earlier["entries"][1]["mcp.lambda1"], 0.1);
+        assert_eq!(earlier["entries"][1]["task"], "lever-pull");
+        earlier["entries"][1]["stochastic_mean"] = json!(0.5);
+        earlier["entries"][1]["stochastic_scores"] = json!([0.5, 0.5]);
         let part: Vec<ConfigResult> = r
             .iter()
             .filter(|c| text(&c.params, "task") == "lever-pull")
@@ -1490,7 +1564,11 @@ data = "d.npz"
                 .unwrap()
         };
         assert_eq!(find("drawer-open", 0.1)["mean"], 0.99, "carried as it was");
-        assert!(find("drawer-open", 0.1)["measured"].is_null());
+        assert_eq!(find("drawer-open", 0.1)["measured"], "2026-12-01");
+        // The part's entries of the same trials keep the date they were measured on; one
+        // whose scores changed is a new measurement (the CLI dates it today).
+        assert_eq!(find("lever-pull", 1.0)["measured"], "2026-12-01");
+        assert!(find("lever-pull", 0.1).get("measured").is_none());
         assert_eq!(
             find("lever-pull", 1.0)["unfinished"],
             0,
@@ -1530,18 +1608,28 @@ data = "d.npz"
 [[coupled.run]]
 algorithm = "oracle"
 preferences = 1000
+"iql.steps" = 30000
+"mcp.steps" = 30000
 [[coupled.run]]
 algorithm = "mr"
 preferences = 500
+"iql.steps" = 20000
+"mcp.steps" = 20000
 [[coupled.run]]
 algorithm = "mr"
 preferences = 1000
+"iql.steps" = 20000
+"mcp.steps" = 20000
 [[coupled.run]]
 algorithm = "mcp"
 preferences = 500
+"iql.steps" = 20000
+"mcp.steps" = 20000
 [[coupled.run]]
 algorithm = "mcp"
 preferences = 1000
+"iql.steps" = 20000
+"mcp.steps" = 20000
 [[coupled.task]]
 task = "drawer-open"
 [[coupled.task]]
@@ -1582,28 +1670,64 @@ task = "lever-pull"
             .unwrap();
         assert_eq!(copy["shared_from"], 1000);
         assert_eq!(copy["mean"], 0.5);
-        // drawer-open-500: oracle .9, mcp .8, mr .4 → 1, 2, 3; lever-pull-500: oracle .5,
-        // mr = mcp .4 → 1, 2.5, 2.5; drawer-open-1000: oracle 1, mcp 2, mr 3;
-        // lever-pull-1000: mcp .7, mr .6, oracle .5 → 3 for oracle.
+        // The copies are not trials: the table is complete with the spec's 10.
+        assert_eq!(comparison_progress(&j), (10, 0, 10, true));
+        // Oracle is the paper's reference, not ranked ("—"): drawer-open-500: mcp .8, mr .4
+        // → 1, 2; lever-pull-500: mr = mcp .4 → 1.5 each; both 1000 rows: mcp .7, mr .6.
         let ranks = comparison_ranks(&j, "algorithm");
         assert_eq!(ranks["rows_ranked"], 4);
-        assert_eq!(ranks["500"]["oracle"], 1.0);
-        assert_eq!(ranks["500"]["mcp"], 2.25);
-        assert_eq!(ranks["500"]["mr"], 2.75);
-        assert_eq!(ranks["1000"]["oracle"], 2.0);
-        assert_eq!(ranks["1000"]["mcp"], 1.5);
-        assert_eq!(ranks["all"]["mr"], (3.0 + 2.5 + 3.0 + 2.0) / 4.0);
+        assert!(ranks["500"].get("oracle").is_none(), "{ranks}");
+        assert!(ranks["all"].get("oracle").is_none(), "{ranks}");
+        assert_eq!(ranks["500"]["mcp"], 1.25);
+        assert_eq!(ranks["500"]["mr"], 1.75);
+        assert_eq!(ranks["1000"]["mcp"], 1.0);
+        assert_eq!(ranks["all"]["mr"], (2.0 + 1.5 + 2.0 + 2.0) / 4.0);
         let md = comparison_markdown(&r, &spec.varying, "algorithm").unwrap();
-        // Oracle's copy is in the 500 row; MR and MCP tie there, both marked second.
+        // The rows are task-preferences, though each run sets its own step keys (Oracle
+        // 30 000, the others 20 000): the budget is the caption's, not a row's.
+        let rows: Vec<&str> = md
+            .lines()
+            .skip(2)
+            .filter_map(|l| l.split(" | ").next())
+            .collect();
+        assert_eq!(
+            rows[..4],
+            [
+                "| drawer-open-1000",
+                "| lever-pull-1000",
+                "| drawer-open-500",
+                "| lever-pull-500"
+            ],
+            "{md}"
+        );
+        let panels: Vec<String> = comparison_rows(&r, &spec.varying, "algorithm")
+            .into_iter()
+            .map(|(row, _)| row)
+            .collect();
+        assert_eq!(
+            panels,
+            [
+                "drawer-open-1000",
+                "lever-pull-1000",
+                "drawer-open-500",
+                "lever-pull-500"
+            ]
+        );
+        // Oracle's copy is in the 500 row, unmarked though highest; MR and MCP tie there,
+        // both marked best.
         assert!(
-            md.contains("| lever-pull-500 | **50.0 ± 0.0** | _40.0 ± 0.0_ | _40.0 ± 0.0_ |"),
+            md.contains("| lever-pull-500 | 50.0 ± 0.0 | **40.0 ± 0.0** | **40.0 ± 0.0** |"),
             "{md}"
         );
         assert!(
-            md.contains("| average rank (500) | 1.00 | 2.75 | 2.25 |"),
+            md.contains("| drawer-open-500 | 90.0 ± 0.0 | _40.0 ± 0.0_ | **80.0 ± 0.0** |"),
             "{md}"
         );
-        assert!(md.contains("| average rank | 1.50 | 2.62 | 1.88 |"), "{md}");
+        assert!(
+            md.contains("| average rank (500) | — | 1.75 | 1.25 |"),
+            "{md}"
+        );
+        assert!(md.contains("| average rank | — | 1.88 | 1.12 |"), "{md}");
         // A row with a column missing is not ranked.
         let partial: Vec<ConfigResult> = r
             .iter()
