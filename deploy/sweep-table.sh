@@ -80,6 +80,24 @@ sac_target() {
         *) echo "" ;;
     esac
 }
+# A part restricted to some tasks (`--only task=a,b`) makes only their datasets.
+ONLY_TASKS=""
+prev=""
+for a in "$@"; do
+    case $prev/$a in
+        --only/task=*) ONLY_TASKS="$ONLY_TASKS ${a#task=}" ;;
+        */--only=task=*) ONLY_TASKS="$ONLY_TASKS ${a#--only=task=}" ;;
+    esac
+    prev=$a
+done
+if [ -n "$ONLY_TASKS" ]; then
+    WANT=" ${ONLY_TASKS//,/ } "
+    KEEP=""
+    for task in $TASKS; do
+        case $WANT in *" $task "*) KEEP="$KEEP $task" ;; esac
+    done
+    TASKS=$KEEP
+fi
 for task in $TASKS; do
     TARGET=$(sac_target "$task")
     if [ -n "$TARGET" ]; then
