@@ -278,8 +278,8 @@ fn report_writes_average_ranks_and_the_line_layout_from_a_real_journal() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("table2");
     std::fs::create_dir_all(&dir).unwrap();
-    let src =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/results/journals/table2-lever-pull");
+    let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../docs/results/journals/table2-old-protocol-lever-pull");
     for f in ["journal.jsonl", "spec.toml"] {
         std::fs::copy(src.join(f), dir.join(f)).unwrap();
     }
@@ -303,15 +303,17 @@ fn report_writes_average_ranks_and_the_line_layout_from_a_real_journal() {
         serde_json::from_str(&std::fs::read_to_string(&cmp).unwrap()).unwrap();
     let ranks = &j["average_rank"];
     assert_eq!(ranks["rows_ranked"], 2, "{ranks}");
-    // Five algorithms ranked in each row: the ranks of a row sum to 1 + … + 5 = 15.
+    // Four of its five algorithms ranked in each row, Oracle being the paper's reference
+    // ("—"): the ranks of a row sum to 1 + … + 4 = 10.
     for g in ["500", "1000", "all"] {
+        assert!(ranks[g].get("oracle").is_none(), "{g}: {ranks}");
         let sum: f64 = ranks[g]
             .as_object()
             .unwrap()
             .values()
             .map(|v| v.as_f64().unwrap())
             .sum();
-        assert!((sum - 15.0).abs() < 1e-9, "{g}: {ranks}");
+        assert!((sum - 10.0).abs() < 1e-9, "{g}: {ranks}");
     }
     let l: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&lines).unwrap()).unwrap();
