@@ -25,6 +25,9 @@
 # replaces those rows' entries in the results file and keeps the others (`sweep report --merge`).
 # A part of a line, budget or sensitivity layout (fig1a, fig2b, budget, table3, table11) is reported in its
 # sweep directory only; `mcp sweep combine` joins the parts' directories for the whole report.
+# Once each part's journal.jsonl and spec.toml are committed in docs/results/journals/ID-PART/,
+#   deploy/sweep-table.sh table2 --whole
+# reports the whole table from them (no trial runs): results file and figures of all parts.
 set -euo pipefail
 # The whole script is one block, read before it runs: a sweep runs for hours from this file,
 # and bash would otherwise read an edited file at the old offsets when the sweep ends.
@@ -59,6 +62,45 @@ case $TABLE in
        exit 2 ;;
 esac
 "$MCP_ROOT/deploy/setup.sh"
+# The per-row mean curves go next to the results: docs/figures/table2-drawer-open-500.png,
+# docs/figures/table3-lambda1.png, …
+figures() {
+    mkdir -p docs/figures
+    for f in "$1"/curves-*.png "$1"/lines-*.png "$1"/budget-*.png; do
+        [ -e "$f" ] || continue
+        name=${f##*/curves-}
+        name=${name##*/lines-}
+        name=${name##*/budget-}
+        cp "$f" "docs/figures/$TABLE-${name#mcp.}"
+    done
+    if [ -e "$1/curves.png" ]; then cp "$1/curves.png" "docs/figures/$TABLE-curves.png"; fi
+    echo "==> figures in docs/figures/$TABLE-*.png"
+}
+if [ "${1:-}" = --whole ]; then
+    # The whole table from its parts' committed journals (docs/results/journals/ID-*/, each
+    # a part's journal.jsonl and spec.toml), on any machine, without running a trial: the
+    # parts joined (`mcp sweep combine`; further arguments go to it), then the report, the
+    # results file and the figures of the whole (Table 2's panels with every algorithm of a
+    # row). A comparison merges into its results file as a part does.
+    shift
+    # ID-whole/ is an earlier combination, not a part.
+    PARTS=()
+    for d in docs/results/journals/"$ID"-*/; do
+        if [ -e "$d/journal.jsonl" ] && [ "$d" != "docs/results/journals/$ID-whole/" ]; then
+            PARTS+=("$d")
+        fi
+    done
+    [ ${#PARTS[@]} -gt 0 ] || { echo "no committed parts of $ID in docs/results/journals/" >&2; exit 1; }
+    echo "==> the whole $ID from ${#PARTS[@]} parts: ${PARTS[*]}"
+    rm -rf "sweeps/$ID-whole"
+    "$MCP_BIN" sweep combine --out "sweeps/$ID-whole" "${PARTS[@]}" "$@"
+    MERGE=()
+    if [ "${OUT[0]}" = --comparison-out ]; then MERGE=(--merge); fi
+    "$MCP_BIN" sweep report --dir "sweeps/$ID-whole" "${OUT[@]}" "${MERGE[@]}" \
+        --command "deploy/sweep-table.sh $TABLE --whole${*:+ $*}"
+    figures "sweeps/$ID-whole"
+    exit 0
+fi
 # The yardstick's behaviour-mode mix per task (docs/results/yardstick.json); none: the default.
 modes() {
     case $1 in
@@ -135,17 +177,6 @@ case " $* " in
 esac
 "$MCP_BIN" sweep report --dir "sweeps/$ID" "${OUT[@]}" "${MERGE[@]}" \
     --command "deploy/sweep-table.sh $TABLE${*:+ $*}"
-# The per-row mean curves go next to the results: docs/figures/table2-drawer-open-500.png,
-# docs/figures/table3-lambda1.png, …
-mkdir -p docs/figures
-for f in "sweeps/$ID"/curves-*.png "sweeps/$ID"/lines-*.png "sweeps/$ID"/budget-*.png; do
-    [ -e "$f" ] || continue
-    name=${f##*/curves-}
-    name=${name##*/lines-}
-    name=${name##*/budget-}
-    cp "$f" "docs/figures/$TABLE-${name#mcp.}"
-done
-if [ -e "sweeps/$ID/curves.png" ]; then cp "sweeps/$ID/curves.png" "docs/figures/$TABLE-curves.png"; fi
-echo "==> figures in docs/figures/$TABLE-*.png"
+figures "sweeps/$ID"
 exit
 }

@@ -279,7 +279,7 @@ fn report_writes_average_ranks_and_the_line_layout_from_a_real_journal() {
     let dir = tmp.path().join("table2");
     std::fs::create_dir_all(&dir).unwrap();
     let src = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../docs/results/journals/table2-old-protocol-lever-pull");
+        .join("../docs/results/journals/old-protocol/table2-lever-pull");
     for f in ["journal.jsonl", "spec.toml"] {
         std::fs::copy(src.join(f), dir.join(f)).unwrap();
     }

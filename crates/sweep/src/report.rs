@@ -407,17 +407,31 @@ pub fn fixed_params(results: &[ConfigResult]) -> BTreeMap<String, serde_json::Va
         .collect()
 }
 
-/// The label of a configuration's row in a comparison: the values of the varying fields
-/// other than `col`, `data` (a task's dataset is coupled to it) and the [`STEP_KEYS`] (each
-/// algorithm has its own budget, which the caption and `steps` give), the task first, e.g.
-/// `drawer-open-500`.
-fn row_label(c: &ConfigResult, varying: &[String], col: &str) -> String {
-    // The task first, as the paper writes its rows (`drawer-open-500`).
+/// The fields of a comparison's row label: the varying fields other than `col`, `data` (a
+/// task's dataset is coupled to it) and a [`STEP_KEYS`] field that is a budget of the
+/// column — one value per `col` value across `results`, as in Table 2, where each algorithm
+/// has its own budget, which the caption and `steps` give. A step key that varies within a
+/// column (a budget sweep) stays a row field. The task first, as the paper writes its rows.
+fn row_fields<'a>(results: &[ConfigResult], varying: &'a [String], col: &str) -> Vec<&'a String> {
+    let per_column = |f: &str| {
+        let mut seen: BTreeMap<String, Option<&ParamValue>> = BTreeMap::new();
+        results.iter().all(|c| {
+            let v = c.params.get(f);
+            *seen.entry(text(&c.params, col)).or_insert(v) == v
+        })
+    };
     let mut fields: Vec<&String> = varying
         .iter()
-        .filter(|f| *f != col && *f != "data" && !STEP_KEYS.contains(&f.as_str()))
+        .filter(|f| *f != col && *f != "data")
+        .filter(|f| !(STEP_KEYS.contains(&f.as_str()) && per_column(f)))
         .collect();
     fields.sort_by_key(|f| *f != "task");
+    fields
+}
+
+/// The label of a configuration's row in a comparison: the values of its [`row_fields`],
+/// e.g. `drawer-open-500`.
+fn row_label(c: &ConfigResult, fields: &[&String]) -> String {
     let parts: Vec<String> = fields.iter().map(|f| text(&c.params, f)).collect();
     if parts.is_empty() {
         "all".into()
@@ -433,10 +447,11 @@ pub fn comparison_markdown(
     varying: &[String],
     col: &str,
 ) -> Result<String, LayoutError> {
+    let fields = row_fields(results, varying, col);
     let rows: Vec<ConfigResult> = share_preference_free(results)
         .into_iter()
         .map(|mut c| {
-            let label = row_label(&c, varying, col);
+            let label = row_label(&c, &fields);
             c.params.remove(SHARED_FROM);
             c.params.insert("setting".into(), ParamValue::Str(label));
             c
@@ -447,7 +462,8 @@ pub fn comparison_markdown(
         .iter()
         .filter_map(|c| {
             let mean = c.mean_std()?.0;
-            let row = text(&c.params, "task");
+            // Ranked within a row of this table (task-preferences in Table 2).
+            let row = text(&c.params, "setting");
             let group = c
                 .params
                 .get("preferences")
@@ -1121,7 +1137,8 @@ pub fn comparison_rows<'a>(
     varying: &[String],
     col: &str,
 ) -> Vec<(String, Vec<&'a ConfigResult>)> {
-    let labels: Vec<String> = results.iter().map(|c| row_label(c, varying, col)).collect();
+    let fields = row_fields(results, varying, col);
+    let labels: Vec<String> = results.iter().map(|c| row_label(c, &fields)).collect();
     ordered(labels.iter().cloned())
         .into_iter()
         .map(|row| {
@@ -1871,7 +1888,18 @@ data = "l.npz"
             };
             Some((s, vec![]))
         };
-        let j = budget_json(&with_budget(&per_config(&run_all(&spec, score))), 0.05).unwrap();
+        let results = per_config(&run_all(&spec, score));
+        // Its results.md is a comparison whose rows keep the budget: here a step key varies
+        // within each algorithm's column, so it is a row field, not the column's budget.
+        let md = comparison_markdown(&results, &spec.varying, "algorithm").unwrap();
+        assert!(md.contains("| drawer-open-20000-20000 |"), "{md}");
+        // Ranked per row of the table (task and budget: MCP first in 4 of 6, MR in 2), Oracle
+        // a reference, PT without a result.
+        assert!(
+            md.contains("| average rank (1000) | 1.33 | 1.67 | — | — |"),
+            "{md}"
+        );
+        let j = budget_json(&with_budget(&results), 0.05).unwrap();
         assert_eq!(
             j["tasks"]["drawer-open"]["mcp"]["flattened_at"],
             json!(20000.0)
