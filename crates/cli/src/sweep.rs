@@ -270,7 +270,8 @@ fn combine(out: &Path, parts: &[PathBuf], allow_spec_differences: bool) -> Resul
             .with_context(|| format!("reading {}", path.display()))?;
         match &spec {
             None => spec = Some((path, text)),
-            Some((first, t)) if *t != text => {
+            // A spec whose comments alone were edited between the parts is the same sweep.
+            Some((first, t)) if !mcp_sweep::spec::same_sweep(t, &text) => {
                 if !allow_spec_differences {
                     anyhow::bail!(
                         "{} and {} differ: parts of one sweep share its spec \

@@ -161,6 +161,19 @@ pub fn learner_config(
     LearnerConfig::resolve(&task, algorithm, None, &overrides)
 }
 
+/// Whether two spec files describe the same sweep: the same TOML values, whatever their
+/// comments, key order or layout (parts of a sweep whose file's header was edited between
+/// them are still one sweep). A file that does not parse is the same as no other.
+pub fn same_sweep(a: &str, b: &str) -> bool {
+    match (
+        toml::from_str::<toml::Table>(a),
+        toml::from_str::<toml::Table>(b),
+    ) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
+}
+
 impl SweepSpec {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|source| SweepError::Io {
@@ -628,6 +641,29 @@ flip = 0.1
             assert!(e.contains(want), "for\n{text}\nwanted `{want}` in: {e}");
             assert!(e.contains("bad.toml"), "{e}");
         }
+    }
+}
+
+#[cfg(test)]
+mod same {
+    /// The budget sweep's committed parts: their spec files' headers were edited between
+    /// parts, their sweep was not.
+    #[test]
+    fn spec_files_that_differ_in_comments_only_are_one_sweep() {
+        let dir =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results/journals");
+        let read = |part: &str| std::fs::read_to_string(dir.join(part).join("spec.toml")).unwrap();
+        let (a, b) = (
+            read("budget-drawer-open-oracle-mr"),
+            read("budget-lever-pull-iql"),
+        );
+        assert_ne!(a, b, "the files differ");
+        assert!(super::same_sweep(&a, &b));
+        // Another value is another sweep, and so is a file that does not parse.
+        let other = b.replacen("seeds = [0, 1, 2]", "seeds = [0, 1]", 1);
+        assert_ne!(other, b, "the edit applied");
+        assert!(!super::same_sweep(&a, &other));
+        assert!(!super::same_sweep(&a, "id = "));
     }
 }
 
