@@ -184,8 +184,9 @@ pub enum LayoutError {
 
 /// A markdown table with one row per value of `row_field` and one column per value of
 /// `col_field`; each cell is mean ± std (%) over seeds. The best two cells of a row are
-/// marked (**best**, _second_), reference algorithms ([`is_reference`]) left out. Every other field must be the same across the table's
-/// cells, so that a cell is one configuration.
+/// marked (**best**, _second_), reference algorithms ([`is_reference`]) left out. Every
+/// other field must be the same across the table's cells, so that a cell is one
+/// configuration.
 pub fn pivot_markdown(
     results: &[ConfigResult],
     row_field: &str,
@@ -1537,8 +1538,6 @@ data = "d.npz"
         assert_eq!(e[0]["mcp.lambda1"], 0.1);
         assert!(e[0].get("data").is_none());
         assert_eq!(e[0]["seeds"], json!([0, 1]));
-        // A part of the table (the lever-pull row, run later with --only) merged into the
-        // earlier file: its entries replace the earlier ones, the others are carried.
         // Every field of an entry is its configuration's (varying) or its result's.
         for e in e {
             for k in e.as_object().unwrap().keys() {
@@ -1548,6 +1547,8 @@ data = "d.npz"
                 );
             }
         }
+        // A part of the table (the lever-pull row, run later with --only) merged into the
+        // earlier file: its entries replace the earlier ones, the others are carried.
         let mut earlier = j.clone();
         for e in earlier["entries"].as_array_mut().unwrap() {
             e["measured"] = json!("2026-12-01");
