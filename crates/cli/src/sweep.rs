@@ -120,7 +120,8 @@ enum SweepCommand {
         /// The parts' sweep directories (each holds journal.jsonl and spec.toml).
         #[arg(required = true)]
         parts: Vec<PathBuf>,
-        /// Accept parts whose spec files differ (a budget changed between parts, say). The
+        /// Accept parts whose spec files differ in their values (a budget changed between
+        /// parts, say; files that differ in comments or layout only need no flag). The
         /// whole keeps the last part's spec; every differing line is printed and written to
         /// `<out>/spec-differences.txt`, and each trial keeps the params it ran with.
         #[arg(long)]
