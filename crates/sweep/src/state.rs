@@ -635,9 +635,10 @@ pub enum StateError {
 }
 
 /// The journal of a whole sweep from the journals of its parts (each a `sweep start --only`
-/// run, on this machine or another): one `created` listing every part's trials, then each
-/// part's events in turn. The parts must be of one sweep and share no trial; the result
-/// replays.
+/// run, on this machine or another): one `created` listing every part's trials in their
+/// spec's order (a trial id `cNNN-sS` says its configuration's place, whichever part ran
+/// it, so a table's columns come out as its spec lists them), then each part's events in
+/// turn. The parts must be of one sweep and share no trial; the result replays.
 pub fn combine(parts: &[Vec<Event>]) -> std::result::Result<Vec<Event>, StateError> {
     let mut head: Option<(Id, u32, u64)> = None;
     let mut trials: Vec<TrialSpec> = Vec::new();
@@ -672,6 +673,16 @@ pub fn combine(parts: &[Vec<Event>]) -> std::result::Result<Vec<Event>, StateErr
         rest.extend(part[1..].iter().cloned());
     }
     let (sweep, max_attempts, lease_ms) = head.ok_or(StateError::NoParts)?;
+    // Stable: the seeds of a configuration keep their order; other ids go last.
+    let configuration = |t: &TrialSpec| {
+        t.trial_id
+            .as_str()
+            .strip_prefix('c')
+            .and_then(|r| r.split_once("-s"))
+            .and_then(|(c, _)| c.parse::<u64>().ok())
+            .unwrap_or(u64::MAX)
+    };
+    trials.sort_by_key(configuration);
     let mut out = vec![Event::Created {
         sweep,
         trials,
@@ -1194,6 +1205,16 @@ mod tests {
             vec![created, l, d]
         };
         let (a, b) = (part(0), part(1));
+        // The whole lists its trials in the spec's order, whichever part came first.
+        let reversed = combine(&[b.clone(), a.clone()]).unwrap();
+        let Event::Created { trials: order, .. } = &reversed[0] else {
+            panic!()
+        };
+        let ids: Vec<&str> = order.iter().map(|t| t.trial_id.as_str()).collect();
+        assert_eq!(
+            ids,
+            [trials[0].trial_id.as_str(), trials[1].trial_id.as_str()]
+        );
         let all = combine(&[a.clone(), b.clone()]).unwrap();
         let mut s = SweepState::from_created(&all[0]).unwrap();
         for ev in &all[1..] {
