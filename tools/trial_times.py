@@ -88,7 +88,11 @@ def report(path: str, table: bool = False) -> None:
         stoch_text = f"{100 * stoch:8.1f}" if stoch is not None else f"{'-':>8}"
         n = len(per_trial.get(trial, []))
         print(f"{trial:<10} {100 * e['score']:6.1f} {stoch_text} {minutes:6.1f} {n}")
-    name = path.rsplit("/", 2)[-2] if "/" in path else path  # the part's directory
+    # The part's directory, under the folder of superseded journals where it is in one.
+    parts = path.split("/")
+    name = parts[-2] if len(parts) > 1 else path
+    if len(parts) > 2 and parts[-3] == "old-protocol":
+        name = f"old-protocol/{name}"
     reused = sum(e["event"] == "reused" for e in done.values())
     done_text = f"{len(done)} of {total}" + (f" ({reused} reused)" if reused else "")
     if not leases:
