@@ -509,7 +509,7 @@ pub fn write_results(dir: &Path, state: &SweepState, varying: &[String]) -> Resu
             plot(
                 &format!("curves-{row}.png"),
                 &format!(" {row}"),
-                &configs,
+                &configs.iter().collect::<Vec<_>>(),
                 &col,
             );
         }

@@ -1132,22 +1132,24 @@ pub fn comparison_progress(j: &serde_json::Value) -> (usize, usize, usize, bool)
 }
 
 /// The configurations of each row of [`comparison_markdown`], rows in first-seen order:
-/// one learning-curve panel per setting (`drawer-open-500`), one series per `col` value.
-pub fn comparison_rows<'a>(
-    results: &'a [ConfigResult],
+/// one learning-curve panel per setting (`drawer-open-500`), one series per `col` value,
+/// a [`PREFERENCE_FREE`] reference in every row it is shown in ([`share_preference_free`]).
+pub fn comparison_rows(
+    results: &[ConfigResult],
     varying: &[String],
     col: &str,
-) -> Vec<(String, Vec<&'a ConfigResult>)> {
+) -> Vec<(String, Vec<ConfigResult>)> {
     let fields = row_fields(results, varying, col);
-    let labels: Vec<String> = results.iter().map(|c| row_label(c, &fields)).collect();
+    let shown = share_preference_free(results);
+    let labels: Vec<String> = shown.iter().map(|c| row_label(c, &fields)).collect();
     ordered(labels.iter().cloned())
         .into_iter()
         .map(|row| {
-            let configs = results
+            let configs = shown
                 .iter()
                 .zip(&labels)
                 .filter(|(_, l)| **l == row)
-                .map(|(c, _)| c)
+                .map(|(c, _)| c.clone())
                 .collect();
             (row, configs)
         })
@@ -1731,6 +1733,15 @@ task = "lever-pull"
                 "lever-pull-500"
             ]
         );
+        // Each panel holds the row's three algorithms, Oracle's copy in the 500 rows.
+        for (row, configs) in comparison_rows(&r, &spec.varying, "algorithm") {
+            let algs: Vec<String> = configs
+                .iter()
+                .map(|c| text(&c.params, "algorithm"))
+                .collect();
+            assert_eq!(algs.len(), 3, "{row}: {algs:?}");
+            assert!(algs.contains(&"oracle".to_string()), "{row}: {algs:?}");
+        }
         // Oracle's copy is in the 500 row, unmarked though highest; MR and MCP tie there,
         // both marked best.
         assert!(
