@@ -10,6 +10,7 @@
 #   deploy/sweep-table.sh table11  # λb on drawer-open and sweep-into → docs/results/table11.json
 #   deploy/sweep-table.sh variants # MCP, MCP-KNR, MCP-Factored, last iterate and mixture → docs/results/variants.json
 #   deploy/sweep-table.sh table8   # Oracle/MR/APPO/MCP on Ant-v5 and Humanoid-v5 (SAC data) → docs/results/table8.json
+#   deploy/sweep-table.sh mcp-lb3  # MCP at λb = 3 where Table 7 has 1 (drawer-open, BPT-wall) → docs/results/mcp-lb3.json
 # Makes the datasets it needs (200 episodes per task, seed 0, as deploy/main.sh does; for
 # the tasks where the default behaviour mix did not separate methods, the mix the yardstick
 # chose — docs/results/yardstick.json, `mode_weights`), then
@@ -34,7 +35,7 @@ set -euo pipefail
 {
 source "$(dirname "$0")/env.sh"
 cd "$MCP_ROOT"
-TABLE=${1:?usage: deploy/sweep-table.sh table2|budget|table3|table3-sweep-into|table11|fig1a|fig2a|fig2b|variants|table8 [launch.sh options]}
+TABLE=${1:?usage: deploy/sweep-table.sh table2|budget|table3|table3-sweep-into|table11|fig1a|fig2a|fig2b|variants|table8|mcp-lb3 [launch.sh options]}
 shift
 case $TABLE in
     table3) SPEC=deploy/sweeps/table3-drawer-open.toml; ID=table3-drawer-open; TASKS="drawer-open"
@@ -58,7 +59,10 @@ case $TABLE in
            OUT=(--variants-out docs/results/variants.json) ;;
     table8) SPEC=deploy/sweeps/table8.toml; ID=table8; TASKS="Ant-v5 Humanoid-v5"
            OUT=(--comparison-out docs/results/table8.json) ;;
-    *) echo "unknown table $TABLE (table2, budget, table3, table3-sweep-into, table11, fig1a, fig2a, fig2b, variants, table8)" >&2
+    mcp-lb3) SPEC=deploy/sweeps/mcp-lb3.toml; ID=mcp-lb3
+           TASKS="drawer-open button-press-topdown-wall"
+           OUT=(--comparison-out docs/results/mcp-lb3.json) ;;
+    *) echo "unknown table $TABLE (table2, budget, table3, table3-sweep-into, table11, fig1a, fig2a, fig2b, variants, table8, mcp-lb3)" >&2
        exit 2 ;;
 esac
 "$MCP_ROOT/deploy/setup.sh"
