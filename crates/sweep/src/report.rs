@@ -1043,7 +1043,8 @@ const SHARED_FROM: &str = "shared_from";
 /// preference count), the `col` values (algorithms) are ranked by mean, best 1, ties sharing
 /// the mean of their places; a row counts only when every column of the table has a mean
 /// in it. Reference algorithms ([`is_reference`]: Oracle) are not ranked. Returns per group
-/// and `"all"` the mean rank of each column, and how many rows were ranked.
+/// and `"all"` the mean rank of each column, and how many rows were ranked: none when fewer
+/// than two columns are compared (one algorithm's sweep ranks nothing).
 pub fn average_ranks(cells: &[(String, String, String, f64)]) -> serde_json::Value {
     let cells: Vec<&(String, String, String, f64)> = cells
         .iter()
@@ -1051,6 +1052,9 @@ pub fn average_ranks(cells: &[(String, String, String, f64)]) -> serde_json::Val
         .collect();
     let cells = cells.as_slice();
     let cols = ordered(cells.iter().map(|c| c.2.clone()));
+    if cols.len() < 2 {
+        return json!({ "rows_ranked": 0 });
+    }
     let rows = ordered(cells.iter().map(|c| format!("{}\u{1f}{}", c.0, c.1)));
     let mut by_group: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
     let mut ranked_rows = 0;
@@ -1767,6 +1771,14 @@ task = "lever-pull"
             .collect();
         let ranks = comparison_ranks(&comparison_json(&partial, &spec.varying), "algorithm");
         assert_eq!(ranks["rows_ranked"], 2);
+        // One compared algorithm alone (a sweep of MCP only) ranks nothing.
+        let alone: Vec<ConfigResult> = r
+            .iter()
+            .filter(|c| text(&c.params, "algorithm") == "mcp")
+            .cloned()
+            .collect();
+        let ranks = comparison_ranks(&comparison_json(&alone, &spec.varying), "algorithm");
+        assert_eq!(ranks, json!({ "rows_ranked": 0 }));
     }
 
     #[test]

@@ -115,6 +115,20 @@ fn param(file: &str, field: &str, v: &toml::Value) -> Result<ParamValue> {
     })
 }
 
+/// A trial's id: its configuration's place in the spec and its seed, `c007-s2`. Every id a
+/// spec makes has this form; [`configuration_of`] reads the place back.
+pub fn trial_id(configuration: usize, seed: u64) -> String {
+    format!("c{configuration:03}-s{seed}")
+}
+
+/// The configuration's place in its spec that a [`trial_id`] names; `None` for any other id
+/// (a hand-made journal's, say).
+pub fn configuration_of(trial_id: &str) -> Option<usize> {
+    let (c, seed) = trial_id.strip_prefix('c')?.split_once("-s")?;
+    seed.parse::<u64>().ok()?;
+    c.parse().ok()
+}
+
 /// A parameter value as it appears on a `--set key=value` line.
 pub fn value_text(v: &ParamValue) -> String {
     match v {
@@ -361,8 +375,7 @@ impl SweepSpec {
                 )
             })?;
             for &seed in &seeds {
-                let tid = Id::new(format!("c{ci:03}-s{seed}"))
-                    .map_err(|e| spec_err(file, e.to_string()))?;
+                let tid = Id::new(trial_id(ci, seed)).map_err(|e| spec_err(file, e.to_string()))?;
                 trials.push(Trial {
                     id: tid,
                     config_index: ci,
@@ -506,6 +519,16 @@ fn check_trial_fields(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_trial_id_reads_back_its_configuration() {
+        assert_eq!(trial_id(7, 2), "c007-s2");
+        assert_eq!(configuration_of(&trial_id(7, 2)), Some(7));
+        assert_eq!(configuration_of(&trial_id(1234, 0)), Some(1234));
+        for other in ["x", "c-s1", "c12", "c12-sx", "t003-s1"] {
+            assert_eq!(configuration_of(other), None, "{other}");
+        }
+    }
 
     const OK: &str = r#"
 id = "t3"
@@ -689,12 +712,13 @@ mod shipped {
                     "variants" => 18, // 2 tasks × MCP and its 2 §5 variants × 3 seeds
                     "table8" => 24,   // Ant, Humanoid × Oracle, MR, APPO, MCP × 3 seeds
                     "budget" => 102,  // (5 × 3 budgets + DPPO, APPO at 40k) × 2 tasks × 3 seeds
+                    "mcp-lb3" => 12,  // 2 tasks × 2 counts × 3 seeds
                     other => panic!("{other}: add its trial count here"),
                 };
                 assert_eq!(s.trials.len(), want, "{}", p.display());
                 n += 1;
             }
         }
-        assert_eq!(n, 10);
+        assert_eq!(n, 11);
     }
 }

@@ -636,7 +636,7 @@ pub enum StateError {
 
 /// The journal of a whole sweep from the journals of its parts (each a `sweep start --only`
 /// run, on this machine or another): one `created` listing every part's trials in their
-/// spec's order (a trial id `cNNN-sS` says its configuration's place, whichever part ran
+/// spec's order (a trial id, `spec::trial_id`, says its configuration's place, whichever part ran
 /// it, so a table's columns come out as its spec lists them), then each part's events in
 /// turn. The parts must be of one sweep and share no trial; the result replays.
 pub fn combine(parts: &[Vec<Event>]) -> std::result::Result<Vec<Event>, StateError> {
@@ -674,14 +674,8 @@ pub fn combine(parts: &[Vec<Event>]) -> std::result::Result<Vec<Event>, StateErr
     }
     let (sweep, max_attempts, lease_ms) = head.ok_or(StateError::NoParts)?;
     // Stable: the seeds of a configuration keep their order; other ids go last.
-    let configuration = |t: &TrialSpec| {
-        t.trial_id
-            .as_str()
-            .strip_prefix('c')
-            .and_then(|r| r.split_once("-s"))
-            .and_then(|(c, _)| c.parse::<u64>().ok())
-            .unwrap_or(u64::MAX)
-    };
+    let configuration =
+        |t: &TrialSpec| crate::spec::configuration_of(t.trial_id.as_str()).unwrap_or(usize::MAX);
     trials.sort_by_key(configuration);
     let mut out = vec![Event::Created {
         sweep,
