@@ -430,6 +430,44 @@ fn row_fields<'a>(results: &[ConfigResult], varying: &'a [String], col: &str) ->
     fields
 }
 
+/// `configs` in the paper's row order (Table 2): grouped by the numeric row fields, smallest
+/// first (all tasks at 500 preferences, then all at 1000), each group's tasks in first-seen
+/// order (the spec's). A field whose values are not all numbers keeps its first-seen order.
+/// Within a row the `col` values (algorithms) keep their first-seen order in `configs`, so
+/// that the table's columns do not depend on which row comes first.
+fn in_row_order(
+    mut configs: Vec<ConfigResult>,
+    fields: &[&String],
+    col: &str,
+) -> Vec<ConfigResult> {
+    let col = col.to_string();
+    let mut keyed: Vec<&String> = fields.iter().copied().filter(|f| *f != "task").collect();
+    keyed.extend(fields.iter().copied().filter(|f| *f == "task"));
+    keyed.push(&col);
+    let orders: Vec<Vec<String>> = keyed
+        .iter()
+        .map(|f| {
+            let mut values = ordered(configs.iter().map(|c| text(&c.params, f)));
+            if **f != col {
+                sort_numeric(&mut values);
+            }
+            values
+        })
+        .collect();
+    let key = |c: &ConfigResult| -> Vec<usize> {
+        keyed
+            .iter()
+            .zip(&orders)
+            .map(|(f, order)| {
+                let v = text(&c.params, f);
+                order.iter().position(|o| *o == v).unwrap_or(usize::MAX)
+            })
+            .collect()
+    };
+    configs.sort_by_cached_key(key);
+    configs
+}
+
 /// The label of a configuration's row in a comparison: the values of its [`row_fields`],
 /// e.g. `drawer-open-500`.
 fn row_label(c: &ConfigResult, fields: &[&String]) -> String {
@@ -449,7 +487,7 @@ pub fn comparison_markdown(
     col: &str,
 ) -> Result<String, LayoutError> {
     let fields = row_fields(results, varying, col);
-    let rows: Vec<ConfigResult> = share_preference_free(results)
+    let rows: Vec<ConfigResult> = in_row_order(share_preference_free(results), &fields, col)
         .into_iter()
         .map(|mut c| {
             let label = row_label(&c, &fields);
@@ -478,10 +516,17 @@ pub fn comparison_markdown(
     if ranks["rows_ranked"].as_u64().unwrap_or(0) > 0
         && let Some(groups) = ranks.as_object()
     {
-        for (g, avg) in groups.iter().filter(|(g, _)| *g != "rows_ranked") {
+        // Per preference count, smallest first, as the paper's rows; then over all of them.
+        let mut group_names: Vec<String> = groups
+            .keys()
+            .filter(|g| !["rows_ranked", "all", ""].contains(&g.as_str()))
+            .cloned()
+            .collect();
+        sort_numeric(&mut group_names);
+        group_names.extend(groups.contains_key("all").then(|| "all".to_string()));
+        for (g, avg) in group_names.iter().map(|g| (g, &groups[g])) {
             let label = match g.as_str() {
                 "all" => "average rank".to_string(),
-                "" => continue,
                 g => format!("average rank ({g})"),
             };
             let cells: Vec<String> = cols
@@ -1205,7 +1250,7 @@ pub fn comparison_progress(j: &serde_json::Value) -> (usize, usize, usize, bool)
     (done, failed, done + failed + open, failed + open == 0)
 }
 
-/// The configurations of each row of [`comparison_markdown`], rows in first-seen order:
+/// The configurations of each row of [`comparison_markdown`], rows in its order:
 /// one learning-curve panel per setting (`drawer-open-500`), one series per `col` value,
 /// a [`PREFERENCE_FREE`] reference in every row it is shown in ([`share_preference_free`]).
 pub fn comparison_rows(
@@ -1214,7 +1259,7 @@ pub fn comparison_rows(
     col: &str,
 ) -> Vec<(String, Vec<ConfigResult>)> {
     let fields = row_fields(results, varying, col);
-    let shown = share_preference_free(results);
+    let shown = in_row_order(share_preference_free(results), &fields, col);
     let labels: Vec<String> = shown.iter().map(|c| row_label(c, &fields)).collect();
     ordered(labels.iter().cloned())
         .into_iter()
@@ -1834,13 +1879,18 @@ task = "lever-pull"
             .skip(2)
             .filter_map(|l| l.split(" | ").next())
             .collect();
+        // In the paper's order: every task at 500, then every task at 1000 (Oracle, seen
+        // first at 1000, does not decide it), then the ranks per count, smallest first.
         assert_eq!(
-            rows[..4],
+            rows,
             [
+                "| drawer-open-500",
+                "| lever-pull-500",
                 "| drawer-open-1000",
                 "| lever-pull-1000",
-                "| drawer-open-500",
-                "| lever-pull-500"
+                "| average rank (500)",
+                "| average rank (1000)",
+                "| average rank",
             ],
             "{md}"
         );
@@ -1851,10 +1901,10 @@ task = "lever-pull"
         assert_eq!(
             panels,
             [
-                "drawer-open-1000",
-                "lever-pull-1000",
                 "drawer-open-500",
-                "lever-pull-500"
+                "lever-pull-500",
+                "drawer-open-1000",
+                "lever-pull-1000"
             ]
         );
         // Each panel holds the row's three algorithms, Oracle's copy in the 500 rows.
