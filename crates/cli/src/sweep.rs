@@ -128,7 +128,8 @@ enum SweepCommand {
         #[arg(required = true)]
         parts: Vec<PathBuf>,
         /// Accept parts whose spec files differ in their values (a budget changed between
-        /// parts, say; files that differ in comments or layout only need no flag). The
+        /// parts, say; files that differ in comments or layout only, or where no part ran —
+        /// one file gives every trial the parts ran — need no flag). The
         /// whole keeps the last part's spec; every differing line is printed and written to
         /// `<out>/spec-differences.txt`, and each trial keeps the params it ran with.
         #[arg(long)]
@@ -271,37 +272,23 @@ fn combine(out: &Path, parts: &[PathBuf], allow_spec_differences: bool) -> Resul
         anyhow::bail!("{} exists: combine into a new directory", journal.display());
     }
     let mut events = Vec::new();
-    let mut spec: Option<(PathBuf, String)> = None;
-    let mut differences = String::new();
+    let mut specs: Vec<(PathBuf, String)> = Vec::new();
     for p in parts {
         events.push(Journal::events(&p.join("journal.jsonl"))?);
         let path = p.join("spec.toml");
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("reading {}", path.display()))?;
-        match &spec {
-            None => spec = Some((path, text)),
-            // A spec whose comments alone were edited between the parts is the same sweep.
-            Some((first, t)) if !mcp_sweep::spec::same_sweep(t, &text) => {
-                if !allow_spec_differences {
-                    anyhow::bail!(
-                        "{} and {} differ: parts of one sweep share its spec \
-                         (--allow-spec-differences combines them anyway, listing the lines)",
-                        first.display(),
-                        path.display()
-                    );
-                }
-                differences.push_str(&spec_differences(first, t, &path, &text));
-                spec = Some((path, text));
-            }
-            Some(_) => {}
-        }
+        specs.push((path, text));
     }
-    if !differences.is_empty() {
-        eprint!("the parts' specs differ; the whole keeps the last one:\n{differences}");
-        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-        std::fs::write(out.join("spec-differences.txt"), &differences)
-            .context("writing spec-differences.txt")?;
-    }
+    let ran: Vec<mcp_proto::msg::TrialSpec> = events
+        .iter()
+        .filter_map(|part| match part.first() {
+            Some(mcp_sweep::state::Event::Created { trials, .. }) => Some(trials.clone()),
+            _ => None,
+        })
+        .flatten()
+        .collect();
+    let spec = whole_spec(&specs, &ran, allow_spec_differences, out)?;
     let all = mcp_sweep::state::combine(&events).map_err(|e| anyhow::anyhow!("combining: {e}"))?;
     let (created, rest) = all.split_first().context("no events")?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -323,6 +310,60 @@ fn combine(out: &Path, parts: &[PathBuf], allow_spec_differences: bool) -> Resul
         p.pending + p.leased
     );
     Ok(())
+}
+
+/// The spec file of a whole combined from parts: theirs when they share one (comments and
+/// layout aside, `same_sweep`); else the first part's file that gives every trial the
+/// parts ran (`first_not_in`: edited only where no part ran, such as a budget set for a
+/// column none of them has); else, with `allow_differences`, the last one, its differing
+/// lines printed and kept in `<out>/spec-differences.txt`.
+fn whole_spec(
+    specs: &[(PathBuf, String)],
+    ran: &[mcp_proto::msg::TrialSpec],
+    allow_differences: bool,
+    out: &Path,
+) -> Result<Option<(PathBuf, String)>> {
+    let Some(first) = specs.first() else {
+        return Ok(None);
+    };
+    let Some(other) = specs
+        .iter()
+        .find(|(_, t)| !mcp_sweep::spec::same_sweep(&first.1, t))
+    else {
+        return Ok(Some(first.clone()));
+    };
+    let gives_all = |(path, text): &&(PathBuf, String)| {
+        SweepSpec::parse(text, &path.display().to_string())
+            .is_ok_and(|s| mcp_sweep::spec::first_not_in(&s, ran).is_none())
+    };
+    if let Some(s) = specs.iter().find(gives_all) {
+        eprintln!(
+            "the parts' spec files differ, only where none of them ran: the whole keeps {}",
+            s.0.display()
+        );
+        return Ok(Some(s.clone()));
+    }
+    if !allow_differences {
+        anyhow::bail!(
+            "{} and {} differ in trials the parts ran: parts of one sweep share its spec \
+             (--allow-spec-differences combines them anyway, listing the lines)",
+            first.0.display(),
+            other.0.display()
+        );
+    }
+    let mut differences = String::new();
+    let mut kept = first;
+    for s in &specs[1..] {
+        if !mcp_sweep::spec::same_sweep(&kept.1, &s.1) {
+            differences.push_str(&spec_differences(&kept.0, &kept.1, &s.0, &s.1));
+            kept = s;
+        }
+    }
+    eprint!("the parts' specs differ; the whole keeps the last one:\n{differences}");
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::write(out.join("spec-differences.txt"), &differences)
+        .context("writing spec-differences.txt")?;
+    Ok(Some(kept.clone()))
 }
 
 /// The lines of spec `a` missing from `b` (`-`) and of `b` missing from `a` (`+`).

@@ -188,6 +188,19 @@ pub fn same_sweep(a: &str, b: &str) -> bool {
     }
 }
 
+/// The first trial of `ran` that `spec` does not give — no trial of that id, or one with
+/// another seed or params — or `None` when it gives them all. Parts of a sweep whose file was
+/// edited only where none of them ran (a column's budget set once the other columns had run)
+/// are one sweep under the edited file: every trial they ran is one of its trials.
+pub fn first_not_in<'a>(spec: &SweepSpec, ran: &'a [TrialSpec]) -> Option<&'a TrialSpec> {
+    ran.iter().find(|t| {
+        !spec
+            .trials
+            .iter()
+            .any(|s| s.id == t.trial_id && s.seed == t.seed && s.params == t.params)
+    })
+}
+
 impl SweepSpec {
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|source| SweepError::Io {
@@ -687,6 +700,43 @@ mod same {
         assert_ne!(other, b, "the edit applied");
         assert!(!super::same_sweep(&a, &other));
         assert!(!super::same_sweep(&a, "id = "));
+    }
+
+    /// Table 2's DPPO budget set after the IQL family's parts ran: another file, but it
+    /// still gives every trial those parts ran; a change to a trial that ran does not.
+    #[test]
+    fn an_edit_where_no_part_ran_keeps_the_parts_one_sweep() {
+        use super::{SweepSpec, first_not_in};
+        let text = r#"
+id = "t2"
+seeds = [0, 1]
+[fixed]
+data = "d.npz"
+task = "lever-pull"
+[[coupled.run]]
+algorithm = "mr"
+"iql.steps" = 20000
+[[coupled.run]]
+algorithm = "dppo"
+"iql.steps" = 40000
+"#;
+        let spec = |t: &str| SweepSpec::parse(t, "t2.toml").unwrap();
+        let before = spec(text);
+        let ran: Vec<_> = before
+            .trials
+            .iter()
+            .filter(|t| t.params["algorithm"] == mcp_proto::msg::ParamValue::Str("mr".into()))
+            .map(|t| t.to_spec(&before.id))
+            .collect();
+        assert_eq!(ran.len(), 2);
+        let dppo_set = text.replacen("\"iql.steps\" = 40000", "\"iql.steps\" = 10000", 1);
+        assert!(!super::same_sweep(text, &dppo_set), "the values differ");
+        assert_eq!(first_not_in(&spec(&dppo_set), &ran), None);
+        let mr_changed = text.replacen("\"iql.steps\" = 20000", "\"iql.steps\" = 30000", 1);
+        assert_eq!(first_not_in(&spec(&mr_changed), &ran), Some(&ran[0]));
+        // A seed the file no longer has is not one of its trials either.
+        let seed_dropped = text.replacen("seeds = [0, 1]", "seeds = [0]", 1);
+        assert_eq!(first_not_in(&spec(&seed_dropped), &ran), Some(&ran[1]));
     }
 }
 
