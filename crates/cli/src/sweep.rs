@@ -280,17 +280,13 @@ fn combine(out: &Path, parts: &[PathBuf], allow_spec_differences: bool) -> Resul
             .with_context(|| format!("reading {}", path.display()))?;
         specs.push((path, text));
     }
-    let ran: Vec<mcp_proto::msg::TrialSpec> = events
-        .iter()
-        .filter_map(|part| match part.first() {
-            Some(mcp_sweep::state::Event::Created { trials, .. }) => Some(trials.clone()),
-            _ => None,
-        })
-        .flatten()
-        .collect();
-    let spec = whole_spec(&specs, &ran, allow_spec_differences, out)?;
     let all = mcp_sweep::state::combine(&events).map_err(|e| anyhow::anyhow!("combining: {e}"))?;
     let (created, rest) = all.split_first().context("no events")?;
+    // Every trial the parts ran: the whole's `created` lists them all.
+    let mcp_sweep::state::Event::Created { trials: ran, .. } = created else {
+        anyhow::bail!("the combined journal does not start with `created`");
+    };
+    let spec = whole_spec(&specs, ran, allow_spec_differences, out)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let (mut j, mut state) = Journal::create(&journal, created)?;
     for ev in rest {

@@ -188,17 +188,14 @@ pub fn same_sweep(a: &str, b: &str) -> bool {
     }
 }
 
-/// The first trial of `ran` that `spec` does not give — no trial of that id, or one with
-/// another seed or params — or `None` when it gives them all. Parts of a sweep whose file was
-/// edited only where none of them ran (a column's budget set once the other columns had run)
-/// are one sweep under the edited file: every trial they ran is one of its trials.
+/// The first trial of `ran` that `spec` does not give — not one of the trials a sweep
+/// started from it journals (same sweep, id, seed and params) — or `None` when it gives them
+/// all. Parts of a sweep whose file was edited only where none of them ran (a column's budget
+/// set once the other columns had run) are one sweep under the edited file: every trial they
+/// ran is one of its trials.
 pub fn first_not_in<'a>(spec: &SweepSpec, ran: &'a [TrialSpec]) -> Option<&'a TrialSpec> {
-    ran.iter().find(|t| {
-        !spec
-            .trials
-            .iter()
-            .any(|s| s.id == t.trial_id && s.seed == t.seed && s.params == t.params)
-    })
+    let given: Vec<TrialSpec> = spec.trials.iter().map(|t| t.to_spec(&spec.id)).collect();
+    ran.iter().find(|t| !given.contains(t))
 }
 
 impl SweepSpec {
