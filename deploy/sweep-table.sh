@@ -120,8 +120,10 @@ fi
 # The yardstick's behaviour-mode mix per task (docs/results/yardstick.json); none: the default.
 modes() {
     case $1 in
-        button-press-topdown|button-press-topdown-wall)
+        button-press-topdown)
             echo "expert=0.15 biased=0.05 other_task=0.15 stop_short=0.35 delayed=0.15 random=0.15" ;;
+        button-press-topdown-wall)
+            echo "expert=0.19 biased=0.05 other_task=0.05 stop_short=0.33 delayed=0.15 random=0.23" ;;
         dial-turn|sweep-into)
             echo "expert=0.35 biased=0.15 other_task=0.2 stop_short=0.15 delayed=0.05 random=0.1" ;;
         sweep)

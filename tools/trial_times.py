@@ -91,8 +91,8 @@ def report(path: str, table: bool = False) -> None:
     # The part's directory, under the folder of superseded journals where it is in one.
     parts = path.split("/")
     name = parts[-2] if len(parts) > 1 else path
-    if len(parts) > 2 and parts[-3] == "old-protocol":
-        name = f"old-protocol/{name}"
+    if len(parts) > 2 and parts[-3] in ("old-protocol", "superseded"):
+        name = f"{parts[-3]}/{name}"
     reused = sum(e["event"] == "reused" for e in done.values())
     done_text = f"{len(done)} of {total}" + (f" ({reused} reused)" if reused else "")
     if not leases:

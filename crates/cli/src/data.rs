@@ -73,7 +73,7 @@ pub struct GenDataArgs {
     #[arg(long, num_args = 1..)]
     pub(crate) mode_weights: Vec<String>,
     /// Steps at which stop-short episodes halt, uniform in [LO, HI) (default: 10 120, or the
-    /// task's own range where the generator has one: 10 50 for button-press-topdown-wall).
+    /// task's own range where the generator has one: 10 30 for button-press-topdown-wall).
     #[arg(long, num_args = 2, value_names = ["LO", "HI"])]
     pub(crate) stop_range: Vec<u32>,
 }

@@ -54,19 +54,23 @@ DEFAULT_WEIGHTS = {
 # reach 80 % (a round of seven mixes: docs/RESULTS.md, "Lever-pull: a generator round").
 TASK_WEIGHTS = {
     "button-press-topdown": {"expert": 0.15, "other_task": 0.15, "biased": 0.05, "stop_short": 0.35, "delayed": 0.15, "random": 0.15},
-    "button-press-topdown-wall": {"expert": 0.15, "other_task": 0.15, "biased": 0.05, "stop_short": 0.35, "delayed": 0.15, "random": 0.15},
+    "button-press-topdown-wall": {"expert": 0.19, "other_task": 0.05, "biased": 0.05, "stop_short": 0.33, "delayed": 0.15, "random": 0.23},
     "sweep": {"expert": 0.25, "other_task": 0.15, "biased": 0.1, "stop_short": 0.3, "delayed": 0.1, "random": 0.1},
     "box-close": {"expert": 0.5, "other_task": 0.15, "biased": 0.1, "stop_short": 0.1, "delayed": 0.05, "random": 0.1},
 }
 # Where a stop-short episode's hand halts: uniform in [lo, hi) steps (`--stop-range`), per
 # task where the default lets the expert finish before it halts. The wall task's expert has
 # pressed the button before most halts in 10–120 (68.5 % of its stop-short episodes succeed,
-# BC 76 %); 10–50 makes them the near-misses they are meant to be (1.4 % succeed) and its data
-# separates methods (Oracle − BC +26.7; docs/RESULTS.md, "Does each dataset separate
-# methods?"). Lever-pull's expert has pulled by step ~70, but 10–65 there separated no method
-# (its generator round), so it keeps the default.
+# BC 76 %); 10–50 made them near-misses (1.4 % succeed) that separated methods at 10k steps,
+# but a hand halted at 40–50 steps holds a shaped reward of 3–4 per step, nearly the press's
+# 4.2, and at Table 2's 20k IQL learns that holding still there is as good as pressing (Oracle
+# 20 %, below BC). 10–30 halts where the reward is 0.8–2.0: a miss by reward as well as by
+# success. With that range the wall task's mix has fewer other-task episodes (which press the
+# button by chance 40 % of the time) and more random ones; at 20k its data separate methods
+# (Oracle − BC +22.0; docs/RESULTS.md, "Ninth part"). Lever-pull's expert has pulled by step
+# ~70, but 10–65 there separated no method (its generator round), so it keeps the default.
 DEFAULT_STOP_RANGE = (10, 120)
-TASK_STOP_RANGE = {"button-press-topdown-wall": (10, 50)}
+TASK_STOP_RANGE = {"button-press-topdown-wall": (10, 30)}
 # Experts whose motion looks purposeful in any task's scene.
 DISTRACTORS = [
     "reach", "push", "drawer-close", "door-open", "button-press", "window-close",
