@@ -758,7 +758,8 @@ mod shipped {
                     "table11" => 30,  // 2 tasks × 5 λb × 3 seeds
                     "variants" => 18, // 2 tasks × MCP and its 2 §5 variants × 3 seeds
                     "table8" => 24,   // Ant, Humanoid × Oracle, MR, APPO, MCP × 3 seeds
-                    "budget" => 102,  // (5 × 3 budgets + DPPO, APPO at 40k) × 2 tasks × 3 seeds
+                    // (5 × 3 budgets + DPPO at 40k + APPO at 40k and 80k) × 2 tasks × 3 seeds
+                    "budget" => 108,
                     "mcp-lb3" => 12,  // 2 tasks × 2 counts × 3 seeds
                     "ipl-chi2" => 18, // 3 tasks × 2 counts × 3 seeds
                     other => panic!("{other}: add its trial count here"),
