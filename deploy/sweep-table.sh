@@ -13,8 +13,8 @@
 #   deploy/sweep-table.sh mcp-lb3  # MCP at λb = 3 where Table 7 has 1 (drawer-open, BPT-wall) → docs/results/mcp-lb3.json
 #   deploy/sweep-table.sh ipl-chi2 # IPL with its code's χ² weight 0.5 (Table 5: 3e-4) → docs/results/ipl-chi2.json
 # Makes the datasets it needs (200 episodes per task, seed 0, as deploy/main.sh does; for
-# the tasks where the default behaviour mix did not separate methods, the mix the yardstick
-# chose — docs/results/yardstick.json, `mode_weights`), then
+# the tasks where the default behaviour mix did not separate methods, the generator's own
+# per-task mix, the one the yardstick chose — docs/results/yardstick.json, `mode_weights`), then
 # deploy/launch.sh (router, coordinator, recorder, evaluator, worker; 2 trials at once with
 # 1 thread each, which gets more steps/s out of 2 cores than 1 trial with 2 threads), then
 # `mcp sweep report` and the per-row curve figures in docs/figures/. Safe to run again: a
@@ -117,20 +117,6 @@ if [ "${1:-}" = --whole ]; then
     figures "sweeps/$ID-whole"
     exit 0
 fi
-# The yardstick's behaviour-mode mix per task (docs/results/yardstick.json); none: the default.
-modes() {
-    case $1 in
-        button-press-topdown)
-            echo "expert=0.15 biased=0.05 other_task=0.15 stop_short=0.35 delayed=0.15 random=0.15" ;;
-        button-press-topdown-wall)
-            echo "expert=0.19 biased=0.05 other_task=0.05 stop_short=0.33 delayed=0.15 random=0.23" ;;
-        dial-turn|sweep-into)
-            echo "expert=0.35 biased=0.15 other_task=0.2 stop_short=0.15 delayed=0.05 random=0.1" ;;
-        sweep)
-            echo "expert=0.25 biased=0.1 other_task=0.15 stop_short=0.3 delayed=0.1 random=0.1" ;;
-        *) echo "" ;;
-    esac
-}
 # MuJoCo tasks have no scripted experts: SAC's replay buffer, stopped at a "medium" return
 # (about half of what SAC reaches there). Hours on 2 cores; resumable (the same command).
 sac_target() {
@@ -174,11 +160,10 @@ while read -r task data <&3; do
         continue
     fi
     if [ ! -f "$data" ]; then
-        MODES=$(modes "$task")
-        echo "==> generating $data (200 episodes, seed 0${MODES:+, modes $MODES})"
-        # shellcheck disable=SC2086 # the mix is a list of words
-        "$MCP_BIN" gen-data --task "$task" --episodes 200 --seed 0 --out "$data" \
-            ${MODES:+--mode-weights $MODES}
+        # The generator's own per-task mix and stop range (datagen.py: TASK_WEIGHTS,
+        # TASK_STOP_RANGE), the ones the yardstick chose (docs/results/yardstick.json).
+        echo "==> generating $data (200 episodes, seed 0)"
+        "$MCP_BIN" gen-data --task "$task" --episodes 200 --seed 0 --out "$data"
     fi
 done 3<<< "$TASK_DATA"
 RESUME=()
