@@ -32,6 +32,7 @@ ROW = re.compile(
 )
 CELL = re.compile(r"\s*([\d.]+)\s*\$\\pm\$\s*([\d.]+)")
 RANK = re.compile(r"^(?:<i>|<b>)?Average Rank(?: -(500|1000))?(?:</i>|</b>)?\t—\t(.*)$")
+BOLD = re.compile(r"</?b>")
 
 
 def ranks(values: dict[str, float]) -> dict[str, float]:
@@ -64,13 +65,13 @@ def parse(path: str) -> None:
                 continue
             row = {}
             for alg, cell in zip(ALGS, cells):
-                c = CELL.match(re.sub(r"</?b>", "", cell))
+                c = CELL.match(BOLD.sub("", cell))
                 if not c:
                     sys.exit(f"{key}: cannot read the cell {cell!r}")
                 row[alg] = {"mean": float(c.group(1)), "std": float(c.group(2))}
             rows[key] = row
         elif (m := RANK.match(line)) and len(rows) >= 8 and not stated.get(m.group(1) or "all"):
-            vals = [float(re.sub(r"</?b>", "", v)) for v in m.group(2).split("\t")]
+            vals = [float(BOLD.sub("", v)) for v in m.group(2).split("\t")]
             stated[m.group(1) or "all"] = dict(zip(RANKED, vals))
     if len(rows) != 16 or set(stated) != {"500", "1000", "all"}:
         sys.exit(f"found {len(rows)} of 16 rows and rank rows {sorted(stated)}")
@@ -132,7 +133,7 @@ def compare(ours_path: str, paper_path: str) -> None:
     cols = [a for a in RANKED if any(a in r for r in ours.values())]
     print(f"| row | {' | '.join(ALGS)} | our order | paper's order (same methods) | ρ | leader |")
     print(f"|---|{'---|' * len(ALGS)}---|---|---|---|")
-    full = {}
+    full = []
     for key in paper:
         row = ours.get(key, {})
         have = [a for a in RANKED if a in row]
@@ -153,7 +154,7 @@ def compare(ours_path: str, paper_path: str) -> None:
             f"{'—' if rho is None else f'{rho:+.2f}'} | {lead} |"
         )
         if set(cols) <= set(have):
-            full[key] = key
+            full.append(key)
     if not full:
         return
     ours_full = {k: ours[k] for k in full}
