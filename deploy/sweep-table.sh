@@ -1,12 +1,11 @@
 #!/usr/bin/env bash
 # Runs one of the paper-table sweeps end to end on this machine and writes its results file:
-#   deploy/sweep-table.sh table3   # λ1/λ2 sensitivity on drawer-open → docs/results/sweep-table3.json
+#   deploy/sweep-table.sh table3   # λ1/λ2 sensitivity on drawer-open, sweep-into → docs/results/table3.json
 #   deploy/sweep-table.sh table2   # Oracle/MR/PT/DPPO/IPL/APPO/MCP on the 8 tasks → docs/results/table2.json
 #   deploy/sweep-table.sh budget   # Table 2's algorithms at 10k/20k/40k steps → docs/results/budget.json
 #   deploy/sweep-table.sh fig1a    # MCP, MR against the number of preferences → docs/results/fig1a.json
 #   deploy/sweep-table.sh fig2a    # MCP's ablations on lever-pull-1000 → docs/results/fig2a.json
 #   deploy/sweep-table.sh fig2b    # MCP, MR against label noise on drawer-open → docs/results/fig2b.json
-#   deploy/sweep-table.sh table3-sweep-into   # λ1/λ2 on sweep-into → docs/results/table3-sweep-into.json
 #   deploy/sweep-table.sh table11  # λb on drawer-open and sweep-into → docs/results/table11.json
 #   deploy/sweep-table.sh variants # MCP, MCP-KNR, MCP-Factored, last iterate and mixture → docs/results/variants.json
 #   deploy/sweep-table.sh table8   # Oracle/MR/APPO/MCP on Ant-v5 and Humanoid-v5 (SAC data) → docs/results/table8.json
@@ -36,12 +35,12 @@ set -euo pipefail
 {
 source "$(dirname "$0")/env.sh"
 cd "$MCP_ROOT"
-TABLES="table2 budget table3 table3-sweep-into table11 fig1a fig2a fig2b variants table8 mcp-lb3 ipl-chi2"
+TABLES="table2 budget table3 table11 fig1a fig2a fig2b variants table8 mcp-lb3 ipl-chi2"
 TABLE=${1:?usage: deploy/sweep-table.sh ${TABLES// /|} [launch.sh options]}
 shift
 case $TABLE in
-    table3) SPEC=deploy/sweeps/table3-drawer-open.toml; ID=table3-drawer-open
-            OUT=(--sensitivity-out docs/results/sweep-table3.json) ;;
+    table3) SPEC=deploy/sweeps/table3.toml; ID=table3
+            OUT=(--sensitivity-out docs/results/table3.json) ;;
     table2) SPEC=deploy/sweeps/table2.toml; ID=table2
             OUT=(--comparison-out docs/results/table2.json)
             # Ranked again with MCP at λb = 3 on every task (`alternatives.mcp-lb3` in the
@@ -60,8 +59,6 @@ case $TABLE in
            OUT=(--comparison-out docs/results/fig2a.json) ;;
     fig2b) SPEC=deploy/sweeps/fig2b.toml; ID=fig2b
            OUT=(--lines-out docs/results/fig2b.json --x flip) ;;
-    table3-sweep-into) SPEC=deploy/sweeps/table3-sweep-into.toml; ID=table3-sweep-into
-           OUT=(--sensitivity-out docs/results/table3-sweep-into.json) ;;
     table11) SPEC=deploy/sweeps/table11.toml; ID=table11
            OUT=(--sensitivity-out docs/results/table11.json) ;;
     variants) SPEC=deploy/sweeps/variants.toml; ID=variants

@@ -259,9 +259,11 @@ fn sort_numeric(values: &mut [String]) {
 }
 
 /// The sensitivity layout of the paper's Table 3: for each varying field other than the
-/// task, the configurations where every other varying field sits at its base value (the
-/// value most configurations share), so that the field varies alone. Returns (field,
-/// those configurations) per field, in the order of `varying`.
+/// task, the configurations where every other varying field sits at its task's base value
+/// (the value most of that task's configurations share), so that the field varies alone.
+/// The base is per task because the paper's is: Table 3 varies λ1 around λ2 = 0.03 on
+/// drawer-open and around 0.1 on sweep-into (each task's Table 7 λ). Returns (field, those
+/// configurations) per field, in the order of `varying`.
 pub fn sensitivity<'a>(
     results: &'a [ConfigResult],
     varying: &[String],
@@ -280,10 +282,15 @@ pub fn sensitivity<'a>(
         .iter()
         .filter(|f| *f != "task" && !of_task(f))
         .collect();
-    let base: BTreeMap<&String, String> = fields
-        .iter()
-        .map(|f| {
-            let vals: Vec<String> = results.iter().map(|c| text(&c.params, f)).collect();
+    let base: BTreeMap<(String, &String), String> = ordered(results.iter().map(task_of))
+        .into_iter()
+        .flat_map(|task| fields.iter().map(move |f| (task.clone(), *f)))
+        .map(|(task, f)| {
+            let vals: Vec<String> = results
+                .iter()
+                .filter(|c| task_of(c) == task)
+                .map(|c| text(&c.params, f))
+                .collect();
             let order = ordered(vals.iter().cloned());
             let modal = order
                 .iter()
@@ -294,7 +301,7 @@ pub fn sensitivity<'a>(
                 })
                 .cloned()
                 .unwrap_or_default();
-            (*f, modal)
+            ((task, f), modal)
         })
         .collect();
     fields
@@ -305,7 +312,7 @@ pub fn sensitivity<'a>(
                 .filter(|c| {
                     fields
                         .iter()
-                        .all(|g| g == f || text(&c.params, g) == base[g])
+                        .all(|g| g == f || text(&c.params, g) == base[&(task_of(c), *g)])
                 })
                 .collect();
             ((*f).clone(), alone)
@@ -1549,6 +1556,106 @@ data = "s.npz"
         );
         let j = sensitivity_json(&r, &spec.varying);
         assert_eq!(j["entries"].as_array().unwrap().len(), 6);
+    }
+
+    /// The paper's Table 3 on two tasks, each around its own Table 7 λ: drawer-open's λ1
+    /// row at λ2 = 0.03, sweep-into's at λ2 = 0.1, from one sweep whose coupled points carry
+    /// the task.
+    #[test]
+    fn each_task_varies_a_field_around_its_own_base() {
+        let point = |task: &str, l1: f64, l2: f64| {
+            format!(
+                "[[coupled.point]]\ntask = \"{task}\"\ndata = \"{task}.npz\"\n\
+                 \"mcp.lambda1\" = {l1:?}\n\"mcp.lambda2\" = {l2:?}\n"
+            )
+        };
+        let mut toml = String::from("id = \"t3\"\nseeds = [0]\n");
+        for (l1, l2) in [
+            (0.1, 0.03),
+            (1.0, 0.03),
+            (10.0, 0.03),
+            (1.0, 0.003),
+            (1.0, 1.0),
+        ] {
+            toml += &point("drawer-open", l1, l2);
+        }
+        for (l1, l2) in [
+            (0.1, 0.1),
+            (0.3, 0.1),
+            (10.0, 0.1),
+            (0.3, 0.003),
+            (0.3, 1.0),
+        ] {
+            toml += &point("sweep-into", l1, l2);
+        }
+        let spec = SweepSpec::parse(&toml, "t3.toml").unwrap();
+        let r = per_config(&run_all(&spec, |i| Some((0.05 * i as f64, vec![]))));
+        let rows = sensitivity(&r, &spec.varying);
+        let fields: Vec<&str> = rows.iter().map(|(f, _)| f.as_str()).collect();
+        assert_eq!(
+            fields,
+            ["mcp.lambda1", "mcp.lambda2"],
+            "data belongs to the task"
+        );
+        let cells = |row: usize, task: &str| -> Vec<(String, String)> {
+            rows[row]
+                .1
+                .iter()
+                .filter(|c| text(&c.params, "task") == task)
+                .map(|c| {
+                    (
+                        text(&c.params, "mcp.lambda1"),
+                        text(&c.params, "mcp.lambda2"),
+                    )
+                })
+                .collect()
+        };
+        let pairs = |v: &[(&str, &str)]| -> Vec<(String, String)> {
+            v.iter()
+                .map(|(a, b)| (a.to_string(), b.to_string()))
+                .collect()
+        };
+        // With one base for both tasks (λ1 = 1 or 0.3, λ2 = 0.03 or 0.1) one task's rows
+        // would be empty or hold only its base point.
+        assert_eq!(
+            cells(0, "drawer-open"),
+            pairs(&[("0.1", "0.03"), ("1.0", "0.03"), ("10.0", "0.03")])
+        );
+        assert_eq!(
+            cells(0, "sweep-into"),
+            pairs(&[("0.1", "0.1"), ("0.3", "0.1"), ("10.0", "0.1")])
+        );
+        assert_eq!(
+            cells(1, "drawer-open"),
+            pairs(&[("1.0", "0.03"), ("1.0", "0.003"), ("1.0", "1.0")])
+        );
+        assert_eq!(
+            cells(1, "sweep-into"),
+            pairs(&[("0.3", "0.1"), ("0.3", "0.003"), ("0.3", "1.0")])
+        );
+        let md = sensitivity_markdown(&r, &spec.varying).unwrap();
+        // One λ2 table for both tasks: a column per value either task has, "—" where a
+        // task's grid does not reach it (here each base is missing from the other's row).
+        let table: Vec<&str> = md
+            .lines()
+            .skip_while(|l| !l.starts_with("| task \\ mcp.lambda2 |"))
+            .take(4)
+            .collect();
+        assert_eq!(
+            table[0], "| task \\ mcp.lambda2 | 0.003 | 0.03 | 0.1 | 1.0 |",
+            "{md}"
+        );
+        for (row, task) in [(2, "drawer-open"), (3, "sweep-into")] {
+            assert!(table[row].starts_with(&format!("| {task} |")), "{md}");
+            assert_eq!(table[row].matches('—').count(), 1, "{md}");
+        }
+        assert_eq!(
+            sensitivity_json(&r, &spec.varying)["entries"]
+                .as_array()
+                .unwrap()
+                .len(),
+            12
+        );
     }
 
     /// Table 3's layout from coupled (λ1, λ2) points: each row holds the configurations

@@ -749,7 +749,8 @@ mod shipped {
             if p.extension().is_some_and(|x| x == "toml") {
                 let s = super::SweepSpec::load(&p).unwrap();
                 let want = match s.id.as_str() {
-                    "table3-drawer-open" | "table3-sweep-into" => 27, // 9 (λ1, λ2) points × 3 seeds
+                    "table3-drawer-open" => 27, // 9 (λ1, λ2) points × 3 seeds
+                    "table3" => 54,             // 2 tasks × 9 (λ1, λ2) points × 3 seeds
                     // 8 tasks × (Oracle once + 6 algorithms × 2 counts) × 3 seeds
                     "table2" => 312,
                     "fig1a" => 48,    // 2 tasks × 2 algorithms × 4 counts × 3 seeds
