@@ -1610,29 +1610,37 @@ data = "s.npz"
                 })
                 .collect()
         };
-        let pairs = |v: &[(&str, &str)]| -> Vec<(String, String)> {
-            v.iter()
-                .map(|(a, b)| (a.to_string(), b.to_string()))
-                .collect()
-        };
         // With one base for both tasks (λ1 = 1 or 0.3, λ2 = 0.03 or 0.1) one task's rows
         // would be empty or hold only its base point.
-        assert_eq!(
-            cells(0, "drawer-open"),
-            pairs(&[("0.1", "0.03"), ("1.0", "0.03"), ("10.0", "0.03")])
-        );
-        assert_eq!(
-            cells(0, "sweep-into"),
-            pairs(&[("0.1", "0.1"), ("0.3", "0.1"), ("10.0", "0.1")])
-        );
-        assert_eq!(
-            cells(1, "drawer-open"),
-            pairs(&[("1.0", "0.03"), ("1.0", "0.003"), ("1.0", "1.0")])
-        );
-        assert_eq!(
-            cells(1, "sweep-into"),
-            pairs(&[("0.3", "0.1"), ("0.3", "0.003"), ("0.3", "1.0")])
-        );
+        let want = [
+            (
+                0,
+                "drawer-open",
+                [("0.1", "0.03"), ("1.0", "0.03"), ("10.0", "0.03")],
+            ),
+            (
+                0,
+                "sweep-into",
+                [("0.1", "0.1"), ("0.3", "0.1"), ("10.0", "0.1")],
+            ),
+            (
+                1,
+                "drawer-open",
+                [("1.0", "0.03"), ("1.0", "0.003"), ("1.0", "1.0")],
+            ),
+            (
+                1,
+                "sweep-into",
+                [("0.3", "0.1"), ("0.3", "0.003"), ("0.3", "1.0")],
+            ),
+        ];
+        for (row, task, points) in want {
+            let points: Vec<(String, String)> = points
+                .iter()
+                .map(|(a, b)| (a.to_string(), b.to_string()))
+                .collect();
+            assert_eq!(cells(row, task), points, "{task}, row {row}");
+        }
         let md = sensitivity_markdown(&r, &spec.varying).unwrap();
         // One λ2 table for both tasks: a column per value either task has, "—" where a
         // task's grid does not reach it (here each base is missing from the other's row).
