@@ -3,7 +3,9 @@
 
 For each run directory (one with `evals.csv`, as the evaluator writes it), the score a run of
 each budget would have had: the mean of its last 5 evaluations up to that step, deterministic
-and stochastic (%). Only for algorithms that schedule nothing by the run's length (DPPO,
+and stochastic (%) — the rule of the budget layout's read-off (`ConfigResult::read_off_at` in
+crates/sweep/src/report.rs, `SCORE_LAST`), which only reads off budgets a configuration has
+no runs of its own at; this reads every budget off the one run. Only for algorithms that schedule nothing by the run's length (DPPO,
 APPO: a run's first n steps are an n-step run's), so that budgets can be compared within one
 run, on one machine:
 
@@ -20,12 +22,13 @@ def readoff(run: str, budgets: list[int], last: int = 5) -> list[tuple[int, floa
     by_step = {int(r["step"]): r for r in rows}
     out = []
     for b in budgets:
+        # As read_off_at: up to `last` evaluations, and only if the run evaluated at b itself.
         steps = [s for s in sorted(by_step) if s <= b][-last:]
-        if len(steps) < last or steps[-1] != b:
+        if not steps or steps[-1] != b:
             out.append(None)  # the run has not reached b (or has no snapshot at b)
             continue
-        det = sum(float(by_step[s]["success_rate"]) for s in steps) / last
-        sto = sum(float(by_step[s]["stochastic_success_rate"]) for s in steps) / last
+        det = sum(float(by_step[s]["success_rate"]) for s in steps) / len(steps)
+        sto = sum(float(by_step[s]["stochastic_success_rate"]) for s in steps) / len(steps)
         out.append((b, 100 * det, 100 * sto))
     return out
 
